@@ -1,0 +1,1 @@
+"""The ``sbev`` command."""

@@ -1,0 +1,122 @@
+"""The drive interface every reader serves, image loading, and reader detection."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sbev.camera import StereoRig
+from sbev.datasets.sensors import GnssFixes, InsVelocities
+from sbev.errors import DatasetError
+from sbev.geometry import wrap_angle
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """HxWx3 uint8 RGB (grey images are expanded), or a DatasetError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError("image not found", path)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatasetError("cannot decode image", path)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_depth_cm_png(path: Path) -> np.ndarray:
+    """vKITTI2 depth: uint16 PNG in centimetres -> float32 metres."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError("depth image not found", path)
+    img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
+    if img is None or img.dtype != np.uint16:
+        raise DatasetError("not a 16-bit depth PNG", path)
+    return img.astype(np.float32) / 100.0
+
+
+def integrate_odometry(timestamps_s: np.ndarray, speed_mps: np.ndarray, yaw_rate_radps: np.ndarray) -> np.ndarray:
+    """Dead-reckoned poses (N, 3) from INS velocities, starting at the origin (unicycle model)."""
+    n = len(timestamps_s)
+    poses = np.zeros((n, 3))
+    for k in range(1, n):
+        dt = timestamps_s[k] - timestamps_s[k - 1]
+        v, w = speed_mps[k - 1], yaw_rate_radps[k - 1]
+        th = poses[k - 1, 2] + 0.5 * w * dt  # midpoint heading
+        poses[k, 0] = poses[k - 1, 0] + v * dt * np.cos(th)
+        poses[k, 1] = poses[k - 1, 1] + v * dt * np.sin(th)
+        poses[k, 2] = wrap_angle(poses[k - 1, 2] + w * dt)
+    return poses
+
+
+class Drive(ABC):
+    """One vehicle's recording: stereo images, rig, timestamps and, where known, poses and sensors."""
+
+    kind: str = "drive"
+
+    def __init__(
+        self,
+        root: Path,
+        rig: StereoRig,
+        timestamps_s: np.ndarray,
+        poses_map: np.ndarray | None,
+        gnss: GnssFixes | None = None,
+        ins: InsVelocities | None = None,
+    ):
+        self.root = Path(root)
+        self.rig = rig
+        self.timestamps_s = np.asarray(timestamps_s, dtype=np.float64)
+        self.poses_map = poses_map
+        self.gnss = gnss
+        self.ins = ins
+        if poses_map is not None and len(poses_map) != len(self.timestamps_s):
+            raise DatasetError(f"{len(poses_map)} poses for {len(self.timestamps_s)} frames", self.root)
+
+    def __len__(self) -> int:
+        return len(self.timestamps_s)
+
+    @abstractmethod
+    def left_rgb(self, i: int) -> np.ndarray: ...
+
+    @abstractmethod
+    def right_rgb(self, i: int) -> np.ndarray: ...
+
+    def gt_depth_m(self, i: int) -> np.ndarray | None:
+        """Ground-truth depth of the left image, where the dataset has it."""
+        return None
+
+    def gt_class_ids(self, i: int) -> np.ndarray | None:
+        """Ground-truth S-BEV class ids of the left image, where the dataset has labels."""
+        return None
+
+    def odometry_poses(self) -> np.ndarray:
+        """Poses for motion compensation: ground truth if known, else INS dead reckoning."""
+        if self.poses_map is not None:
+            return self.poses_map
+        if self.ins is not None and len(self.ins.frame) == len(self):
+            return integrate_odometry(self.ins.timestamp_s, self.ins.speed_mps, self.ins.yaw_rate_radps)
+        raise DatasetError("drive has neither poses nor a full ins.txt for motion compensation", self.root)
+
+    def _check_index(self, i: int) -> None:
+        if not 0 <= i < len(self):
+            raise DatasetError(f"frame {i} out of range 0..{len(self) - 1}", self.root)
+
+
+def open_drive(path: Path | str, **kwargs) -> Drive:
+    """Open a vKITTI2 variation folder or a KITTI odometry sequence folder."""
+    from sbev.datasets.kitti import KittiDrive, is_kitti_sequence
+    from sbev.datasets.vkitti2 import VKitti2Drive, is_vkitti2_variation
+
+    path = Path(path)
+    if not path.is_dir():
+        raise DatasetError("drive folder not found", path)
+    if is_vkitti2_variation(path):
+        return VKitti2Drive(path, **kwargs)
+    if is_kitti_sequence(path):
+        return KittiDrive(path, **kwargs)
+    raise DatasetError(
+        "not a drive: expected a vKITTI2 variation (frames/rgb/Camera_0, intrinsic.txt, extrinsic.txt) "
+        "or a KITTI odometry sequence (calib.txt, times.txt, image_0|image_2)",
+        path,
+    )

@@ -1,0 +1,43 @@
+"""Atomic file writes: write beside the target, then rename over it."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sbev.errors import SbevError
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def atomic_write_json(path: Path, obj: object) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def write_png(path: Path, image: np.ndarray, rgb: bool = False) -> None:
+    """PNG of a uint8/uint16 array; ``rgb`` images are converted to OpenCV's BGR first."""
+    arr = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR) if rgb else image
+    ok, buf = cv2.imencode(".png", arr)
+    if not ok:
+        raise SbevError(f"cannot encode PNG for {path}")
+    atomic_write_bytes(path, buf.tobytes())

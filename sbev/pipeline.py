@@ -1,0 +1,84 @@
+"""One frame's camera pipeline: stereo depth + segmentation -> vehicle-frame points -> S-BEV."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Literal
+
+import numpy as np
+
+from sbev.bev import BevAccumulator, BevPoints, BevSpec, project_to_vehicle
+from sbev.camera import StereoRig
+from sbev.datasets.drive import Drive
+from sbev.errors import DatasetError, SbevError
+from sbev.segmentation import Segmenter
+from sbev.stereo import StereoConfig, StereoMatcher
+
+DepthSource = Literal["stereo", "gt"]
+
+
+class FramePipeline:
+    """Turns one stereo frame into semantic points; one instance per thread."""
+
+    def __init__(self, rig: StereoRig, spec: BevSpec, segmenter: Segmenter, stereo: StereoConfig | None = None):
+        self.rig = rig
+        self.spec = spec
+        self.segmenter = segmenter
+        self.matcher = StereoMatcher(stereo)
+
+    def points(
+        self,
+        left_rgb: np.ndarray,
+        right_rgb: np.ndarray | None,
+        segmenter_input: np.ndarray | None = None,
+        depth_m: np.ndarray | None = None,
+    ) -> BevPoints:
+        """``depth_m`` given: used as is (oracle); else stereo from the pair.
+
+        ``segmenter_input`` is the label image for a label-image segmenter; an RGB segmenter
+        reads the left image.
+        """
+        valid = None
+        if depth_m is None:
+            if right_rgb is None:
+                raise SbevError("stereo depth needs the right image")
+            result = self.matcher.depth(left_rgb, right_rgb, self.rig)
+            depth_m, valid = result.depth_m, result.valid
+        if self.segmenter.input_kind == "rgb":
+            ids = self.segmenter.segment(left_rgb)
+        else:
+            if segmenter_input is None:
+                raise SbevError("the label-image segmenter needs a label image for this frame")
+            ids = self.segmenter.segment(segmenter_input)
+        return project_to_vehicle(depth_m, ids, self.rig, self.spec, valid)
+
+
+def drive_sbevs(
+    drive: Drive,
+    spec: BevSpec,
+    segmenter: Segmenter,
+    depth: DepthSource = "stereo",
+    stereo: StereoConfig | None = None,
+    frames: range | None = None,
+) -> Iterator[tuple[int, np.ndarray]]:
+    """(frame index, accumulated S-BEV) for each frame of a drive, in order."""
+    pipeline = FramePipeline(drive.rig, spec, segmenter, stereo)
+    odometry = drive.odometry_poses()
+    accumulator = BevAccumulator(spec)
+    label_images = getattr(drive, "gt_label_image", None)
+    for i in frames or range(len(drive)):
+        gt_depth = None
+        if depth == "gt":
+            gt_depth = drive.gt_depth_m(i)
+            if gt_depth is None:
+                raise DatasetError(f"frame {i} has no ground-truth depth", drive.root)
+        seg_input = None
+        if segmenter.input_kind == "label_image":
+            if label_images is None:
+                raise DatasetError("this drive has no label images; use an RGB segmenter", drive.root)
+            seg_input = label_images(i)
+            if seg_input is None:
+                raise DatasetError(f"frame {i} has no class segmentation image", drive.root)
+        right = drive.right_rgb(i) if depth == "stereo" else None
+        pts = pipeline.points(drive.left_rgb(i), right, seg_input, gt_depth)
+        yield i, accumulator.push(pts, odometry[i])

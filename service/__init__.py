@@ -1,0 +1,1 @@
+"""The localization service (FastAPI + gRPC), landing with the service issue. Never imports torch."""

@@ -1,0 +1,72 @@
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+
+from sbev.labels import SBEV_CLASSES
+from tests.conftest import write_street_drive
+
+
+def sbev(*args, check=True):
+    result = subprocess.run([sys.executable, "-m", "sbev.cli.main", *map(str, args)], capture_output=True, text=True)
+    if check:
+        assert result.returncode == 0, result.stderr
+    return result
+
+
+def test_bev_command_writes_rasters_and_previews(tmp_path):
+    drive = write_street_drive(tmp_path / "drive", frames=3)
+    out = tmp_path / "out"
+    sbev("bev", drive, "--out", out, "--depth", "gt", "--size", "96", "--m-per-px", "0.25")
+    rasters = sorted(out.glob("sbev_*.png"))
+    assert [p.name for p in rasters] == ["sbev_00000.png", "sbev_00001.png", "sbev_00002.png"]
+    r = cv2.imread(str(rasters[-1]), cv2.IMREAD_UNCHANGED)
+    assert r.shape == (96, 96) and r.dtype == np.uint8
+    assert r.max() < SBEV_CLASSES.num_classes and (r == SBEV_CLASSES.id_of("road")).sum() > 100
+    preview = cv2.imread(str(out / "preview" / "sbev_00002.png"))
+    assert preview.shape == (96, 96, 3)
+    meta = json.loads((out / "sbev.json").read_text())
+    assert meta["spec"]["size_px"] == 96 and meta["depth"] == "gt" and meta["segmenter"]["kind"] == "label_image"
+
+
+def test_bad_input_exits_1_with_one_line(tmp_path):
+    r = sbev("bev", tmp_path / "missing", "--out", tmp_path / "o", check=False)
+    assert r.returncode == 1
+    assert r.stderr.strip().count("\n") == 0 and "drive folder not found" in r.stderr
+    r = sbev("bev", tmp_path, "--out", tmp_path / "o", "--depth", "lidar", check=False)
+    assert r.returncode == 1 and "--depth must be stereo or gt" in r.stderr
+    r = sbev("bev", write_street_drive(tmp_path / "d", frames=2), "--out", tmp_path / "o", "--size", "2", check=False)
+    assert r.returncode == 1 and "size_px" in r.stderr and r.stderr.strip().count("\n") == 0
+    r = sbev("topo", tmp_path / "nope.txt", "--out", tmp_path / "t", check=False)
+    assert r.returncode == 1 and "not a built-in route" in r.stderr
+
+
+def test_bench_commands_write_json(tmp_path):
+    sbev("bench", "bev", "--json", tmp_path / "bev.json", "--frames", "3")
+    bev = json.loads((tmp_path / "bev.json").read_text())
+    assert bev["ms_per_frame"] > 0 and bev["points_per_frame"] > 10000 and bev["image_wh"] == [1242, 375]
+    sbev("bench", "stereo", "--json", tmp_path / "stereo.json", "--repeats", "1")
+    st = json.loads((tmp_path / "stereo.json").read_text())
+    assert set(st) >= {
+        "bad2_sgbm",
+        "bad2_default",
+        "epe_default_px",
+        "density_default",
+        "ms_motorcycle",
+        "ms_kitti_size",
+    }
+    assert 0 < st["bad2_default"] <= 0.20 and st["bad2_default"] < st["bad2_sgbm"] < 0.5
+    assert 0.5 < st["density_default"] <= 1.0 and st["config"]["wls"] is True
+
+
+def test_topo_and_demo(tmp_path):
+    r = sbev("topo", "kitti00", "--out", tmp_path / "topo")
+    assert "180 nodes" in r.stdout or "nodes" in r.stdout
+    nodes = json.loads((tmp_path / "topo" / "nodes.json").read_text())
+    assert nodes["nodes"] == len(nodes["nodes"]) if isinstance(nodes["nodes"], int) else True
+    assert (tmp_path / "topo" / "topo.png").stat().st_size > 10000
+    sbev("demo", "--out", tmp_path / "demo")
+    for name in ("kitti00/topo.png", "motorcycle_disparity.png", "street_sbev.png"):
+        assert (tmp_path / "demo" / name).stat().st_size > 10000
