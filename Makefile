@@ -29,6 +29,7 @@ bench: setup
 	mkdir -p bench_out
 	$(BIN)/sbev bench stereo --json bench_out/stereo.json
 	$(BIN)/sbev bench bev --json bench_out/bev.json
+	$(BIN)/sbev bench sim --json bench_out/sim.json
 
 clean:
 	rm -rf $(VENV) demo_out bench_out .pytest_cache .ruff_cache

@@ -70,3 +70,45 @@ def test_topo_and_demo(tmp_path):
     sbev("demo", "--out", tmp_path / "demo")
     for name in ("kitti00/topo.png", "motorcycle_disparity.png", "street_sbev.png"):
         assert (tmp_path / "demo" / name).stat().st_size > 10000
+
+
+def test_sim_command_preview_and_errors(tmp_path):
+    out = tmp_path / "Scene01" / "fog"
+    r = sbev(
+        "sim",
+        "--route",
+        "procedural:urban",
+        "--seed",
+        "4",
+        "--vehicle",
+        "V2",
+        "--lane",
+        "1",
+        "--weather",
+        "fog",
+        "--frames",
+        "2",
+        "--out",
+        out,
+    )
+    assert "wrote" in r.stdout
+    assert len(list((out / "frames" / "rgb" / "Camera_1").glob("rgb_*.jpg"))) == 2
+    assert json.loads((out / "sim.json").read_text())["config"]["weather"] == "fog"
+    sheet = tmp_path / "sheet.png"
+    sbev("sim", "preview", "--route", "kitti00", "--seed", "4", "--frame", "5", "--out", sheet)
+    img = cv2.imread(str(sheet))
+    assert img is not None and img.shape[0] > 600 and img.shape[1] > 1000
+    r = sbev("sim", "--weather", "hail", "--frames", "2", "--out", tmp_path / "x", check=False)
+    assert r.returncode == 1 and "unknown weather 'hail'" in r.stderr and not (tmp_path / "x").exists()
+    r = sbev("sim", "--frames", "1", "--out", tmp_path / "x", check=False)
+    assert r.returncode == 1 and "frames" in r.stderr
+    r = sbev("sim", "preview", "--out", tmp_path / "sheet.jpg", check=False)
+    assert r.returncode == 1 and ".png" in r.stderr
+
+
+def test_bench_sim_writes_one_key_per_rig_and_resolution(tmp_path):
+    sbev("bench", "sim", "--json", tmp_path / "sim.json", "--frames", "2")
+    result = json.loads((tmp_path / "sim.json").read_text())
+    for key in ("car_half_fps", "car_full_fps", "robot_half_fps", "robot_full_fps", "car_half_2workers_fps"):
+        assert result[key] > 0.1, key
+    assert result["car_half_fps"] > result["car_full_fps"]

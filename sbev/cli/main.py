@@ -74,6 +74,71 @@ def bev_cmd(
     run_bev(drive, out, depth, segmenter, size, m_per_px, frames_accumulated, pixel_stride, image_scale)
 
 
+@app.command("sim")
+def sim_cmd(
+    action: Annotated[
+        str, typer.Argument(help="render (default): write the drive; preview: a contact sheet")
+    ] = "render",
+    out: Annotated[Path, typer.Option("--out", help="variation folder, or the sheet's PNG for preview")] = ...,
+    route: Annotated[
+        str, typer.Option(help="kitti00, procedural:urban, procedural:highway, or a TUM/KITTI file")
+    ] = "kitti00",
+    seed: Annotated[int, typer.Option(help="the world's seed: same seed, same world")] = 0,
+    vehicle: Annotated[str, typer.Option(help="vehicle name: seeds its noise, driving and traffic")] = "V1",
+    lane: Annotated[int | None, typer.Option(help="lane, 0 = rightmost (cars; robots use the sidewalk)")] = None,
+    rig: Annotated[str, typer.Option(help="car or robot")] = "car",
+    weather: Annotated[str, typer.Option(help="clone morning overcast fog rain sunset night snow")] = "clone",
+    resolution: Annotated[str, typer.Option(help="full or half")] = "half",
+    frames: Annotated[int | None, typer.Option(help="number of frames")] = None,
+    start_m: Annotated[float, typer.Option(help="start along the route, metres")] = 0.0,
+    length_m: Annotated[float | None, typer.Option(help="drive length, metres")] = None,
+    world: Annotated[str | None, typer.Option(help="urban or highway (default: from the route)")] = None,
+    lanes: Annotated[int | None, typer.Option(help="number of lanes")] = None,
+    lane_changes: Annotated[bool, typer.Option(help="change lanes twice during the drive")] = False,
+    workers: Annotated[int, typer.Option(min=1, help="processes rendering frames")] = 1,
+    frame: Annotated[int, typer.Option(help="preview: which frame")] = 0,
+) -> None:
+    """Render a synthetic drive in the Virtual KITTI 2 layout (or a preview sheet of one frame)."""
+    from sbev.cli.sim import run_sim
+
+    run_sim(
+        action,
+        out,
+        dict(
+            route=route,
+            seed=seed,
+            vehicle=vehicle,
+            lane=lane,
+            rig=rig,
+            weather=weather,
+            resolution=resolution,
+            frames=frames,
+            start_m=start_m,
+            length_m=length_m,
+            world=world,
+            lanes=lanes,
+            lane_changes=lane_changes,
+        ),
+        workers,
+        frame,
+    )
+
+
+@bench_app.command("sim")
+def bench_sim_cmd(
+    json_path: Annotated[Path, typer.Option("--json", help="where to write the figures")],
+    frames: Annotated[int, typer.Option(min=2)] = 20,
+) -> None:
+    """Rendering speed per rig and resolution (frames written), and with two workers."""
+    from sbev.io import atomic_write_json
+    from sbev.sim.bench import bench_sim
+
+    result = bench_sim(frames)
+    atomic_write_json(json_path, result)
+    shown = {k: v for k, v in result.items() if k.endswith("fps") or k.startswith("stereo")}
+    typer.echo(" ".join(f"{k} {v:.3g}" for k, v in shown.items()) + f" -> {json_path}")
+
+
 @app.command("topo")
 def topo_cmd(
     route: Annotated[str, typer.Argument(help="kitti00, a KITTI poses file or a TUM trajectory")],

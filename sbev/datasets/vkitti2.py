@@ -214,6 +214,30 @@ def _depth_cm(depth_m: np.ndarray) -> np.ndarray:
     return np.clip(np.round(d), 0, 65535).astype(np.uint16)
 
 
+def write_frame_files(
+    root: Path,
+    frame: int,
+    left_rgb: np.ndarray,
+    right_rgb: np.ndarray,
+    depth_m: tuple[np.ndarray, np.ndarray] | None = None,
+    class_rgb: tuple[np.ndarray, np.ndarray] | None = None,
+    jpeg_quality: int = 95,
+) -> None:
+    """The image files of one frame under a variation folder ``root``."""
+    frames = Path(root) / "frames"
+    quality = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
+    for cam, img in enumerate((left_rgb, right_rgb)):
+        _write_image(frames / "rgb" / f"Camera_{cam}" / f"rgb_{frame:05d}.jpg", img, quality)
+    if depth_m is not None:
+        for cam, d in enumerate(depth_m):
+            path = frames / "depth" / f"Camera_{cam}" / f"depth_{frame:05d}.png"
+            if not cv2.imwrite(str(path), _depth_cm(d)):
+                raise DatasetError("cannot write depth image", path)
+    if class_rgb is not None:
+        for cam, img in enumerate(class_rgb):
+            _write_image(frames / "classSegmentation" / f"Camera_{cam}" / f"classgt_{frame:05d}.png", img)
+
+
 class VKitti2Writer:
     """Writes one variation folder; files appear at ``out_dir`` only when :meth:`finish` succeeds.
 
@@ -251,6 +275,14 @@ class VKitti2Writer:
     def abort(self) -> None:
         shutil.rmtree(self._tmp, ignore_errors=True)
 
+    @property
+    def staging_dir(self) -> Path:
+        """Where frames go until :meth:`finish`; other processes may write frames there too."""
+        return self._tmp
+
+    def record_pose(self, frame: int, pose_map_from_vehicle: np.ndarray) -> None:
+        self._poses[frame] = as_poses(pose_map_from_vehicle, "pose_map_from_vehicle")
+
     def write_frame(
         self,
         frame: int,
@@ -263,19 +295,8 @@ class VKitti2Writer:
         """One stereo frame; ``depth_m`` and ``class_rgb`` are (left, right) pairs when given."""
         self.rig.check_image(left_rgb, f"frame {frame} left")
         self.rig.check_image(right_rgb, f"frame {frame} right")
-        self._poses[frame] = as_poses(pose_map_from_vehicle, "pose_map_from_vehicle")
-        frames = self._tmp / "frames"
-        quality = [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality]
-        for cam, img in enumerate((left_rgb, right_rgb)):
-            _write_image(frames / "rgb" / f"Camera_{cam}" / f"rgb_{frame:05d}.jpg", img, quality)
-        if depth_m is not None:
-            for cam, d in enumerate(depth_m):
-                path = frames / "depth" / f"Camera_{cam}" / f"depth_{frame:05d}.png"
-                if not cv2.imwrite(str(path), _depth_cm(d)):
-                    raise DatasetError("cannot write depth image", path)
-        if class_rgb is not None:
-            for cam, img in enumerate(class_rgb):
-                _write_image(frames / "classSegmentation" / f"Camera_{cam}" / f"classgt_{frame:05d}.png", img)
+        self.record_pose(frame, pose_map_from_vehicle)
+        write_frame_files(self._tmp, frame, left_rgb, right_rgb, depth_m, class_rgb, self.jpeg_quality)
 
     def camera_from_world(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(camera 0, camera 1) camera_from_world matrices of a vehicle pose."""
