@@ -63,3 +63,41 @@ def plot_sbev(path: Path, raster: np.ndarray, m_per_px: float, title: str, table
     ax.legend(handles, [table.names[i] for i in present], loc="upper right", fontsize=7)
     ax.set_title(title)
     _save(fig, path)
+
+
+def plot_bundle(path: Path, bundle, panels: int = 4) -> None:
+    """The bundle's topological map (node poses, index rows per node) beside a few node averages."""
+    m = bundle.manifest
+    nodes = bundle.nodes_map
+    rows = np.bincount(bundle.row_to_node(), minlength=len(nodes))
+    avg = bundle.node_average()
+    shown = np.linspace(0, len(nodes) - 1, min(panels, len(nodes))).astype(int) if avg is not None else []
+    fig = plt.figure(figsize=(13, 6))
+    ax = fig.add_axes([0.04, 0.08, 0.5, 0.84])
+    sc = ax.scatter(nodes[:, 0], nodes[:, 1], c=rows, cmap="viridis", s=18, zorder=3)
+    ax.quiver(nodes[:, 0], nodes[:, 1], np.cos(nodes[:, 2]), np.sin(nodes[:, 2]), scale=40, width=0.003, color="k")
+    for k in shown:
+        ax.annotate(str(k), nodes[k, :2], color="red", fontsize=9)
+    fig.colorbar(sc, ax=ax, label="index rows per node")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(
+        f"{len(nodes)} nodes, {m.faiss_rows} index rows; "
+        f"node accuracy {m.metrics.get('node_accuracy', float('nan')) * 100:.1f} %"
+    )
+    spec = m.bev_spec
+    for j, k in enumerate(shown):
+        sub = fig.add_axes([0.6 + 0.2 * (j % 2), 0.52 - 0.44 * (j // 2), 0.18, 0.4])
+        sub.imshow(
+            SBEV_CLASSES.colorize(avg[k]),
+            extent=(
+                spec.size_px / 2 * spec.m_per_px,
+                -spec.size_px / 2 * spec.m_per_px,
+                0,
+                spec.size_px * spec.m_per_px,
+            ),
+        )
+        sub.set_title(f"node {k} average", fontsize=9)
+        sub.tick_params(labelsize=7)
+    _save(fig, path)

@@ -14,9 +14,61 @@ from pydantic import ValidationError
 
 from sbev.errors import SbevError
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, help="S-BEV localization: maps, benchmarks, tools.")
+app = typer.Typer(
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    help="S-BEV localization: maps, benchmarks, tools.",
+)
 bench_app = typer.Typer(no_args_is_help=True, help="Measured benchmarks, written as JSON.")
 app.add_typer(bench_app, name="bench")
+map_app = typer.Typer(no_args_is_help=True, help="Build, inspect and check map bundles.")
+app.add_typer(map_app, name="map")
+
+
+@map_app.command("build")
+def map_build_cmd(
+    drives: Annotated[list[Path], typer.Argument(help="mapping drives (vKITTI2 or KITTI layout, with poses)")],
+    out: Annotated[Path, typer.Option("--out", help="bundle: a .tar.gz, or a directory")],
+    preset: Annotated[
+        str, typer.Option(help="tiny (tests), demo (1 km in 15 min), paper (the paper's sizes)")
+    ] = "demo",
+    ablation: Annotated[str, typer.Option(help="base, avg (reconstruct the input) or aug (no augmentation)")] = "base",
+    seed: Annotated[int, typer.Option()] = 0,
+    device: Annotated[str, typer.Option(help="cpu or cuda")] = "cpu",
+    oracle: Annotated[list[str] | None, typer.Option(help="use ground-truth labels and/or depth (repeatable)")] = None,
+    segmenter: Annotated[
+        Path | None, typer.Option(help="an external ONNX segmenter's config JSON instead of training one")
+    ] = None,
+) -> None:
+    """Train the segmenter, autoencoder, index and regressor on drives; write a validated bundle."""
+    from sbev.cli.mapping import run_build
+
+    run_build(drives, out, preset, ablation, seed, device, tuple(oracle or ()), segmenter)
+
+
+@map_app.command("inspect")
+def map_inspect_cmd(
+    bundle: Annotated[Path, typer.Argument(help="a bundle (.tar.gz or directory)")],
+    png: Annotated[Path | None, typer.Option(help="where to draw the map (default: BUNDLE.png)")] = None,
+) -> None:
+    """Validate a bundle, print its summary and draw its topological map with node-average S-BEVs."""
+    from sbev.cli.mapping import run_inspect
+
+    run_inspect(bundle, png)
+
+
+@map_app.command("segeval")
+def map_segeval_cmd(
+    bundle: Annotated[Path, typer.Argument(help="a bundle with a segmenter")],
+    drives: Annotated[list[Path], typer.Argument(help="drives with label images, e.g. one per weather")],
+    every: Annotated[int, typer.Option(min=1, help="use every n-th frame")] = 5,
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the table as JSON")] = None,
+) -> None:
+    """Mean IoU of the bundle's segmenter on each drive (seen and unseen weathers)."""
+    from sbev.cli.mapping import run_segeval
+
+    run_segeval(bundle, drives, every, json_path)
 
 
 @bench_app.command("stereo")
@@ -160,8 +212,9 @@ def demo_cmd(out: Annotated[Path, typer.Option("--out")] = Path("demo_out")) -> 
 
 
 def main() -> None:
+    """Usage errors are typer's (exit 2); the library's errors become one line and exit 1."""
     try:
-        app(standalone_mode=False)
+        app()
     except SbevError as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(1)
@@ -170,16 +223,9 @@ def main() -> None:
         where = ".".join(str(p) for p in first["loc"]) or "input"
         typer.echo(f"error: invalid setting {where}: {first['msg']}", err=True)
         sys.exit(1)
-    except (typer.Abort, KeyboardInterrupt):
+    except KeyboardInterrupt:
         typer.echo("aborted", err=True)
         sys.exit(130)
-    except Exception as exc:  # click usage errors carry their own exit code
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        raise
 
 
 if __name__ == "__main__":

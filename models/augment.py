@@ -1,0 +1,62 @@
+"""Augmentations. S-BEV: rotation and shifts are exact in a bird's-eye view, so the relative-pose
+label is corrected by the same motion. Images: photometric only (the segmenter must not learn
+other weathers from their pictures)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from sbev.bev import BevSpec
+
+
+def _pix_from_vehicle(spec: BevSpec) -> np.ndarray:
+    """3x3 affine: vehicle (x, y) -> raster (col, row) with pixel centres at integers."""
+    n, m = spec.size_px, spec.m_per_px
+    return np.array([[0.0, -1.0 / m, n / 2 - 0.5], [-1.0 / m, 0.0, n - 0.5], [0.0, 0.0, 1.0]])
+
+
+def warp_sbev(
+    raster: np.ndarray, spec: BevSpec, delta: np.ndarray, interpolation: int = cv2.INTER_NEAREST
+) -> np.ndarray:
+    """The S-BEV seen from a vehicle moved by ``delta`` = (dx, dy, dtheta) in its own frame.
+
+    A point p' in the new frame is ``delta * p'`` in the old one; the new pose relative to any
+    node is ``rel * delta``. ``raster`` is (S, S) class ids (nearest) or (S, S, C) float maps
+    (pass ``cv2.INTER_LINEAR``).
+    """
+    c, s = np.cos(delta[2]), np.sin(delta[2])
+    old_from_new = np.array([[c, -s, delta[0]], [s, c, delta[1]], [0.0, 0.0, 1.0]])
+    pix = _pix_from_vehicle(spec)
+    src_from_dst = pix @ old_from_new @ np.linalg.inv(pix)
+    n = spec.size_px
+    return cv2.warpAffine(
+        raster,
+        src_from_dst[:2],
+        (n, n),
+        flags=interpolation | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
+
+
+def random_delta(rng: np.random.Generator, rotate_deg: float, lateral_m: float, longitudinal_m: float) -> np.ndarray:
+    return np.array(
+        [
+            rng.uniform(-longitudinal_m, longitudinal_m),
+            rng.uniform(-lateral_m, lateral_m),
+            np.deg2rad(rng.uniform(-rotate_deg, rotate_deg)),
+        ]
+    )
+
+
+def photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Brightness, contrast, gamma, colour cast, blur and noise on a uint8 RGB image."""
+    img = image.astype(np.float32) / 255.0
+    img = img ** rng.uniform(0.6, 1.6)
+    img = (img - 0.5) * rng.uniform(0.6, 1.3) + 0.5
+    img = img * rng.uniform(0.4, 1.3) * rng.uniform(0.85, 1.15, 3)
+    if rng.random() < 0.3:
+        img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.5, 1.5))
+    img = img + rng.normal(0, rng.uniform(0.0, 0.04), img.shape)
+    return np.clip(img * 255.0, 0, 255).astype(np.uint8)

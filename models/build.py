@@ -1,0 +1,574 @@
+"""``sbev map build``: drives -> segmenter, S-BEVs, autoencoder, FAISS index, regressor -> bundle.
+
+Stages run in order with a progress bar each; the resolved config is saved in the bundle. For a
+given seed the build is deterministic on the CPU.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import tempfile
+import time
+import uuid
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from models.augment import photometric, random_delta, warp_sbev
+from models.config import MapBuildConfig
+from models.nets import AutoEncoder, Regressor, SegNet
+from sbev.bundle import write_bundle
+from sbev.datasets import open_drive
+from sbev.datasets.drive import Drive
+from sbev.errors import ConfigError, DatasetError, SbevError
+from sbev.geometry import angle_diff, se2_compose, se2_inverse, se2_relative
+from sbev.labels import SBEV_CLASSES
+from sbev.localizer import one_hot, rel_pose_from_output
+from sbev.pipeline import drive_sbevs
+from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
+from sbev.stereo import StereoConfig
+from sbev.topo import TopoConfig, build_topo_map
+
+NUM_CLASSES = SBEV_CLASSES.num_classes
+PARITY_TOL = 1e-4
+SEG_MEAN = (0.45, 0.45, 0.45)
+SEG_STD = (0.25, 0.25, 0.25)
+
+
+_DEVICE = torch.device("cpu")  # set by main() from the config
+
+
+def _t(array: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(array).to(_DEVICE)
+
+
+class BuildError(SbevError):
+    """Input that cannot make a map, found before any training."""
+
+
+@dataclass
+class Frames:
+    """Every frame of the mapping drives, flattened: which drive, which index, pose, node, split."""
+
+    drive: np.ndarray
+    index: np.ndarray
+    poses_map: np.ndarray
+    node: np.ndarray
+    train: np.ndarray  # bool
+
+
+def _seed_all(seed: int, threads: int, device: str) -> None:
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True, warn_only=device != "cpu")  # bit-exact on the CPU only
+    cv2.setNumThreads(threads)
+
+
+def _load_drives(paths: list[Path]) -> list[Drive]:
+    drives = []
+    for p in paths:
+        d = open_drive(p)
+        if d.poses_map is None:
+            raise BuildError(f"{p}: a mapping drive needs poses (GNSS/INS or ground truth)")
+        if len(d) < 10:
+            raise BuildError(f"{p}: {len(d)} frames is too short to map")
+        drives.append(d)
+    first = drives[0].rig
+    for d in drives[1:]:
+        r = d.rig
+        if (
+            (r.width_px, r.height_px) != (first.width_px, first.height_px)
+            or abs(r.fx_px - first.fx_px) > 1e-3 * first.fx_px
+            or abs(r.baseline_m - first.baseline_m) > 1e-3
+        ):
+            raise BuildError(
+                f"{d.root}: its camera ({r.width_px}x{r.height_px}, fx {r.fx_px:.1f}, b {r.baseline_m:.3f} m) "
+                f"differs from {drives[0].root}'s; map one rig at a time"
+            )
+    # read one image of each to fail on unreadable data now, not hours into training
+    for d in drives:
+        d.left_rgb(0), d.right_rgb(len(d) - 1)
+        if getattr(d, "gt_label_image", None) is None or d.gt_label_image(0) is None:
+            raise BuildError(f"{d.root}: no class segmentation images to train the segmenter on")
+    return drives
+
+
+def _frames(drives: list[Drive], conf: MapBuildConfig) -> tuple[Frames, object]:
+    poses = np.concatenate([d.poses_map for d in drives])
+    topo = build_topo_map(poses, TopoConfig(translation_m=conf.topo_translation_m, heading_deg=conf.topo_heading_deg))
+    if len(topo) < 2:
+        raise BuildError(
+            f"the drives make {len(topo)} topological node(s); a map needs at least 2 "
+            f"(drive further than {conf.topo_translation_m} m)"
+        )
+    node = topo.assign(poses).node
+    rng = np.random.default_rng([conf.seed, 11])
+    train = np.ones(len(poses), bool)
+    for n in range(len(topo)):
+        members = np.nonzero(node == n)[0]
+        k = int(round(conf.heldout_share * len(members)))
+        if len(members) >= 3 and k:
+            train[rng.permutation(members)[:k]] = False
+    drive = np.concatenate([np.full(len(d), i) for i, d in enumerate(drives)])
+    index = np.concatenate([np.arange(len(d)) for d in drives])
+    return Frames(drive, index, poses, node, train), topo
+
+
+def _bar(items, desc: str, progress: bool, **kw):
+    return tqdm(items, desc=desc, disable=not progress, unit=kw.pop("unit", "it"), leave=False, **kw)
+
+
+def _export(model: nn.Module, example: torch.Tensor, path: Path, in_name: str, out_name: str) -> float:
+    """ONNX export, then onnxruntime vs torch on the example: returns the max abs difference."""
+    import onnxruntime as ort
+
+    model.eval().cpu()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            model,
+            (example,),
+            str(path),
+            input_names=[in_name],
+            output_names=[out_name],
+            opset_version=17,
+            dynamic_axes={in_name: {0: "batch"}, out_name: {0: "batch"}},
+            dynamo=False,
+        )
+    with torch.no_grad():
+        want = model(example).numpy()
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {in_name: example.numpy()})[0]
+    diff = float(np.max(np.abs(got - want)))
+    if diff > PARITY_TOL:
+        raise BuildError(f"{path.name}: onnxruntime differs from torch by {diff:.2e} (limit {PARITY_TOL:g})")
+    return diff
+
+
+def _train_segmenter(
+    drives, frames: Frames, conf: MapBuildConfig, staging: Path, progress: bool
+) -> tuple[OnnxSegmenterConfig, dict]:
+    c = conf.segmenter
+    h, w = c.input_hw
+    ids = np.nonzero(frames.train)[0]
+    ids = ids[np.linspace(0, len(ids) - 1, min(c.max_frames, len(ids))).astype(int)]
+    images, labels = [], []
+    for i in _bar(ids, "segmenter data", progress, unit="frame"):
+        d = drives[frames.drive[i]]
+        images.append(cv2.resize(d.left_rgb(int(frames.index[i])), (w, h), interpolation=cv2.INTER_AREA))
+        labels.append(cv2.resize(d.gt_class_ids(int(frames.index[i])), (w, h), interpolation=cv2.INTER_NEAREST))
+    images, labels = np.stack(images), np.stack(labels)
+    net = SegNet(NUM_CLASSES, c.width).to(_DEVICE)
+    opt = torch.optim.Adam(net.parameters(), lr=c.lr)
+    rng = np.random.default_rng([conf.seed, 21])
+    mean, std = np.array(SEG_MEAN, np.float32), np.array(SEG_STD, np.float32)
+
+    def tensor(batch: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(((batch.astype(np.float32) / 255.0 - mean) / std).transpose(0, 3, 1, 2).copy())  # CPU
+
+    net.train()
+    for _ in _bar(range(c.epochs), "segmenter", progress, unit="epoch"):
+        order = rng.permutation(len(images))
+        for start in range(0, len(order), c.batch_size):
+            sel = order[start : start + c.batch_size]
+            batch = np.stack([photometric(images[j], rng) for j in sel])
+            target = labels[sel].astype(np.int64)
+            if rng.random() < 0.5:
+                batch, target = batch[:, :, ::-1], target[:, :, ::-1]
+            loss = nn.functional.cross_entropy(net(tensor(batch).to(_DEVICE)), _t(target.copy()))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    diff = _export(net, tensor(images[:2]), staging / "segmenter.onnx", "image", "logits")
+    names = SBEV_CLASSES.names
+    seg_conf = OnnxSegmenterConfig(
+        model_path=staging / "segmenter.onnx",
+        input_size_hw=(h, w),
+        mean=SEG_MEAN,
+        std=SEG_STD,
+        output="logits",
+        label_set=None,
+        label_names=names,
+        mapping={"empty": None, **{n: n for n in names[1:]}},
+        intra_op_threads=conf.threads,
+    )
+    return seg_conf, {"segmenter_onnx_max_abs_diff": diff, "segmenter_train_frames": int(len(images))}
+
+
+def _external_segmenter(config_path: Path, staging: Path, threads: int) -> tuple[OnnxSegmenterConfig, dict]:
+    """A user's own ONNX segmenter (config JSON as for ``sbev bev --segmenter``), copied into the bundle."""
+    import shutil
+
+    import onnxruntime as ort
+
+    try:
+        raw = json.loads(Path(config_path).read_text())
+    except (OSError, ValueError) as exc:
+        raise BuildError(f"{config_path}: cannot read segmenter config ({exc})") from None
+    model = Path(raw.get("model_path", ""))
+    model = model if model.is_absolute() else Path(config_path).parent / model
+    if not model.is_file():
+        raise BuildError(f"{config_path}: segmenter model {model} not found")
+    shutil.copyfile(model, staging / "segmenter.onnx")
+    conf = OnnxSegmenterConfig.model_validate(
+        {**raw, "model_path": staging / "segmenter.onnx", "intra_op_threads": threads}
+    )
+    session = ort.InferenceSession(str(staging / "segmenter.onnx"), providers=["CPUExecutionProvider"])
+
+    def spec(values) -> list[dict]:
+        return [
+            {"name": v.name, "dtype": "float32", "shape": [d if isinstance(d, int) else -1 for d in v.shape]}
+            for v in values
+        ]
+
+    return conf, {
+        "file": "segmenter.onnx",
+        "inputs": spec(session.get_inputs())[:1],
+        "outputs": spec(session.get_outputs())[:1],
+    }
+
+
+def _sbevs(drives, frames: Frames, conf: MapBuildConfig, segmenter, progress: bool) -> np.ndarray:
+    depth = "gt" if "depth" in conf.oracle else "stereo"
+    out = np.zeros((len(frames.drive), conf.bev.size_px, conf.bev.size_px), np.uint8)
+    k = 0
+    stereo = StereoConfig(image_scale=conf.stereo_scale)
+    for d in drives:
+        for _, raster in _bar(
+            drive_sbevs(d, conf.bev, segmenter, depth, stereo),
+            f"S-BEV {d.root.name}",
+            progress,
+            total=len(d),
+            unit="frame",
+        ):
+            out[k] = raster
+            k += 1
+    return out
+
+
+def _augment(
+    rasters: np.ndarray, conf: MapBuildConfig, rng: np.random.Generator, enabled: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    a = conf.augment
+    deltas = np.zeros((len(rasters), 3))
+    if not enabled:
+        return rasters, deltas
+    out = np.empty_like(rasters)
+    for i, r in enumerate(rasters):
+        deltas[i] = random_delta(rng, a.rotate_deg, a.lateral_m, a.longitudinal_m)
+        out[i] = warp_sbev(r, conf.bev, deltas[i])
+    return out, deltas
+
+
+def _balanced(frames: Frames, n_nodes: int, per_node: int, rng: np.random.Generator) -> np.ndarray:
+    """The same number of training frames for every node (drawn with replacement)."""
+    picks = []
+    for n in range(n_nodes):
+        members = np.nonzero(frames.train & (frames.node == n))[0]
+        if len(members):
+            picks.append(rng.choice(members, per_node, replace=len(members) < per_node))
+    return rng.permutation(np.concatenate(picks))
+
+
+def _node_frame_averages(sbev, frames: Frames, nodes_map: np.ndarray, conf: MapBuildConfig) -> np.ndarray:
+    """Per node, the pixel-wise average one-hot S-BEV of its training frames, each first moved
+    into the node's own frame: (nodes, S, S, C) float16."""
+    size = conf.bev.size_px
+    out = np.zeros((len(nodes_map), size, size, NUM_CLASSES), np.float32)
+    count = np.zeros(len(nodes_map))
+    for i in np.nonzero(frames.train)[0]:
+        n = frames.node[i]
+        rel = se2_relative(nodes_map[n], frames.poses_map[i])
+        in_node = warp_sbev(sbev[i], conf.bev, se2_inverse(rel))  # seen from the node's pose
+        out[n] += np.eye(NUM_CLASSES, dtype=np.float32)[in_node]
+        count[n] += 1
+    return (out / np.maximum(count, 1)[:, None, None, None]).astype(np.float16)
+
+
+def _train_autoencoder(
+    sbev, frames: Frames, nodes_map: np.ndarray, average: np.ndarray, conf: MapBuildConfig, progress: bool
+) -> AutoEncoder:
+    """Paper III-C: reconstruct the node's average S-BEV (``base``), here seen from the sample's
+    own pose relative to the node, so that the latent must carry that pose for the regressor;
+    or the input itself (``avg`` ablation)."""
+    c = conf.autoencoder
+    size = conf.bev.size_px
+    ae = AutoEncoder(NUM_CLASSES, size, c.width, c.latent_channels).to(_DEVICE)
+    opt = torch.optim.Adam(ae.parameters(), lr=c.lr)
+    rng = np.random.default_rng([conf.seed, 31])
+    ae.train()
+    for _ in _bar(range(c.epochs), "autoencoder", progress, unit="epoch"):
+        order = _balanced(frames, len(nodes_map), c.samples_per_node, rng)
+        for start in range(0, len(order), c.batch_size):
+            sel = order[start : start + c.batch_size]
+            batch, delta = _augment(sbev[sel], conf, rng, conf.ablation != "aug")
+            x = _t(one_hot(batch, NUM_CLASSES))
+            if conf.ablation == "avg":
+                target = x
+            else:
+                rel = se2_relative(nodes_map[frames.node[sel]], se2_compose(frames.poses_map[sel], delta))
+                views = [
+                    warp_sbev(average[n].astype(np.float32), conf.bev, r, cv2.INTER_LINEAR)
+                    for n, r in zip(frames.node[sel], rel, strict=True)
+                ]
+                target = _t(np.stack(views).transpose(0, 3, 1, 2).copy())
+            loss = nn.functional.mse_loss(ae(x), nn.functional.avg_pool2d(target, 2))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    ae.eval()
+    return ae
+
+
+def _embed(encoder: nn.Module, rasters: np.ndarray, batch: int = 64) -> np.ndarray:
+    out = []
+    with torch.no_grad():
+        for start in range(0, len(rasters), batch):
+            out.append(encoder(_t(one_hot(rasters[start : start + batch], NUM_CLASSES))).cpu().numpy())
+    return np.concatenate(out).astype(np.float32)
+
+
+def _neighbours(nodes_map: np.ndarray, conf: MapBuildConfig) -> list[np.ndarray]:
+    d = np.linalg.norm(nodes_map[:, None, :2] - nodes_map[None, :, :2], axis=-1)
+    a = np.abs(angle_diff(nodes_map[:, None, 2], nodes_map[None, :, 2]))
+    near = (d <= 2.5 * conf.topo_translation_m) & (a <= np.deg2rad(conf.topo_heading_deg))
+    np.fill_diagonal(near, False)
+    return [np.nonzero(row)[0] for row in near]
+
+
+def _targets(rel: np.ndarray, scale: float) -> np.ndarray:
+    return np.stack([rel[:, 0] / scale, rel[:, 1] / scale, np.cos(rel[:, 2]), np.sin(rel[:, 2])], axis=1).astype(
+        np.float32
+    )
+
+
+def _latent_pool(
+    encoder, sbev, frames: Frames, conf: MapBuildConfig, rng: np.random.Generator, copies: int, progress: bool
+):
+    """Latents of every training frame and of ``copies`` augmented views of it, with the motion
+    each view implies: the regressor then samples from this pool instead of re-encoding."""
+    train = np.nonzero(frames.train)[0]
+    frame_ids, deltas, latents = [], [], []
+    for c in _bar(range(copies + 1), "latent pool", progress, unit="pass"):
+        views, delta = _augment(sbev[train], conf, rng, c > 0)
+        frame_ids.append(train)
+        deltas.append(delta)
+        latents.append(_embed(encoder, views))
+    return np.concatenate(frame_ids), np.concatenate(deltas), np.concatenate(latents)
+
+
+def _train_regressor(
+    encoder, sbev, frames: Frames, nodes_map, conf: MapBuildConfig, scale: float, progress: bool
+) -> Regressor:
+    c = conf.regressor
+    n_nodes = len(nodes_map)
+    rng = np.random.default_rng([conf.seed, 41])
+    augment = conf.ablation != "aug"
+    pool_frame, pool_delta, pool_latent = _latent_pool(
+        encoder, sbev, frames, conf, rng, c.pool_copies if augment else 0, progress
+    )
+    reg = Regressor(n_nodes, pool_latent.shape[1], c.hidden, c.dropout).to(_DEVICE)
+    opt = torch.optim.Adam(reg.parameters(), lr=c.lr)
+    neighbours = _neighbours(nodes_map, conf)
+    by_node = [np.nonzero(frames.node[pool_frame] == n)[0] for n in range(n_nodes)]
+    reg.train()
+    for _ in _bar(range(c.epochs), "regressor", progress, unit="epoch"):
+        # the same number of samples for every node, drawn from the pool
+        order = rng.permutation(np.concatenate([rng.choice(m, c.samples_per_node) for m in by_node if len(m)]))
+        for start in range(0, len(order), c.batch_size):
+            sel = order[start : start + c.batch_size]
+            label = frames.node[pool_frame[sel]].copy()
+            if augment and c.off_by_one > 0:
+                # off-by-one: the same view, labelled with a neighbouring node and its relative pose
+                for j in np.nonzero(rng.random(len(sel)) < c.off_by_one)[0]:
+                    if len(neighbours[label[j]]):
+                        label[j] = rng.choice(neighbours[label[j]])
+            pose = se2_compose(frames.poses_map[pool_frame[sel]], pool_delta[sel])  # the (virtually moved) vehicle
+            rel = se2_relative(nodes_map[label], pose)
+            hot = np.zeros((len(sel), n_nodes), np.float32)
+            hot[np.arange(len(sel)), label] = 1.0
+            x = _t(np.concatenate([hot, pool_latent[sel]], axis=1))
+            loss = nn.functional.mse_loss(reg(x), _t(_targets(rel, scale)))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    reg.eval()
+    return reg
+
+
+def _evaluate(encoder, reg, index, row_to_node, sbev, frames: Frames, nodes_map, scale) -> tuple[dict, np.ndarray]:
+    test = np.nonzero(~frames.train)[0]
+    if not len(test):
+        raise BuildError("no held-out frames: every node has fewer than 3 frames")
+    emb = _embed(encoder, sbev[test])
+    _, rows = index.search(emb, 1)
+    pred_node = row_to_node[rows[:, 0]]
+    true_node = frames.node[test]
+    n_nodes = len(nodes_map)
+
+    def regress(nodes: np.ndarray) -> np.ndarray:
+        hot = np.zeros((len(nodes), n_nodes), np.float32)
+        hot[np.arange(len(nodes)), nodes] = 1.0
+        with torch.no_grad():
+            out = reg(_t(np.concatenate([hot, emb], axis=1))).cpu().numpy()
+        return rel_pose_from_output(out, scale)
+
+    truth_rel = se2_relative(nodes_map[true_node], frames.poses_map[test])
+    fine = regress(true_node)
+    est = se2_compose(nodes_map[pred_node], regress(pred_node))
+    err_vehicle = se2_relative(frames.poses_map[test], est)  # error in the true vehicle frame: long, lat, theta
+    cov = np.cov(err_vehicle.T) + np.diag([1e-4, 1e-4, 1e-6])
+    metrics = {
+        "heldout_frames": int(len(test)),
+        "node_accuracy": float(np.mean(pred_node == true_node)),
+        "mae_x_m": float(np.mean(np.abs(fine[:, 0] - truth_rel[:, 0]))),
+        "mae_y_m": float(np.mean(np.abs(fine[:, 1] - truth_rel[:, 1]))),
+        "mae_theta_deg": float(np.rad2deg(np.mean(np.abs(angle_diff(fine[:, 2], truth_rel[:, 2]))))),
+        "raw_mae_long_m": float(np.mean(np.abs(err_vehicle[:, 0]))),
+        "raw_mae_lat_m": float(np.mean(np.abs(err_vehicle[:, 1]))),
+        "raw_mae_theta_deg": float(np.rad2deg(np.mean(np.abs(err_vehicle[:, 2])))),
+    }
+    return metrics, cov
+
+
+def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: bool = True) -> dict:
+    """Build a bundle; returns its metrics and timings."""
+    import faiss
+
+    global _DEVICE
+    if conf.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda: no CUDA device is visible to torch")
+    _DEVICE = torch.device(conf.device)
+    if conf.bev.size_px % 32:
+        raise ConfigError(f"S-BEV size {conf.bev.size_px} must be divisible by 32 for the autoencoder")
+    _seed_all(conf.seed, conf.threads, conf.device)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    drives = _load_drives([Path(p) for p in drive_paths])
+    frames, topo = _frames(drives, conf)
+    nodes_map = topo.nodes_map
+    scale = conf.topo_translation_m
+    timings["check_s"] = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory(prefix="sbev-build-") as tmp:
+        staging = Path(tmp) / "bundle"
+        staging.mkdir()
+        metrics: dict = {}
+        t = time.perf_counter()
+        seg_spec = None
+        if "labels" in conf.oracle:
+            segmenter = drives[0].label_segmenter()
+            seg_conf = None
+        elif conf.segmenter_config is not None:
+            seg_conf, seg_spec = _external_segmenter(conf.segmenter_config, staging, conf.threads)
+            segmenter = OnnxSegmenter(seg_conf)
+        else:
+            seg_conf, seg_metrics = _train_segmenter(drives, frames, conf, staging, progress)
+            metrics.update(seg_metrics)
+            segmenter = OnnxSegmenter(seg_conf)
+        timings["segmenter_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        sbev = _sbevs(drives, frames, conf, segmenter, progress)
+        timings["sbev_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        average = _node_frame_averages(sbev, frames, nodes_map, conf)
+        np.save(staging / "node_average.npy", average.argmax(axis=-1).astype(np.uint8), allow_pickle=False)
+        ae = _train_autoencoder(sbev, frames, nodes_map, average, conf, progress)
+        encoder = ae.encoder
+        timings["autoencoder_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        rng = np.random.default_rng([conf.seed, 51])
+        train = np.nonzero(frames.train)[0]
+        index_rasters, index_nodes = [sbev[train]], [frames.node[train]]
+        for _ in range(conf.augment.index_copies if conf.ablation != "aug" else 0):
+            index_rasters.append(_augment(sbev[train], conf, rng, True)[0])
+            index_nodes.append(frames.node[train])
+        emb = _embed(encoder, np.concatenate(index_rasters))
+        row_to_node = np.concatenate(index_nodes).astype(np.int64)
+        index = faiss.index_factory(emb.shape[1], conf.faiss_index)
+        if not index.is_trained:
+            index.train(emb)
+        index.add(emb)
+        timings["index_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        reg = _train_regressor(encoder, sbev, frames, nodes_map, conf, scale, progress)
+        timings["regressor_s"] = time.perf_counter() - t
+        held, cov = _evaluate(encoder, reg, index, row_to_node, sbev, frames, nodes_map, scale)
+        metrics.update(held)
+        size = conf.bev.size_px
+        metrics["encoder_onnx_max_abs_diff"] = _export(
+            encoder,
+            torch.from_numpy(one_hot(sbev[train[:2]], NUM_CLASSES)),
+            staging / "encoder.onnx",
+            "sbev_onehot",
+            "embedding",
+        )
+        reg_example = torch.from_numpy(np.concatenate([np.eye(len(topo), dtype=np.float32)[:2], emb[:2]], axis=1))
+        metrics["regressor_onnx_max_abs_diff"] = _export(
+            reg, reg_example, staging / "regressor.onnx", "node_and_embedding", "pose"
+        )
+        faiss.write_index(index, str(staging / "index.faiss"))
+        np.save(staging / "row_to_node.npy", row_to_node, allow_pickle=False)
+        timings["total_s"] = time.perf_counter() - t0
+        d = emb.shape[1]
+        manifest = {
+            "map_id": str(uuid.uuid5(uuid.NAMESPACE_URL, f"sbev:{conf.seed}:{nodes_map.round(3).tolist()}")),
+            "map_version": 1,
+            "created_utc": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
+            "bev_spec": conf.bev.model_dump(),
+            "class_names": list(SBEV_CLASSES.names),
+            "topo": {"translation_m": conf.topo_translation_m, "heading_deg": conf.topo_heading_deg},
+            "nodes": [
+                {"id": i, "x": float(x), "y": float(y), "theta": float(th)} for i, (x, y, th) in enumerate(nodes_map)
+            ],
+            "embedding_dim": int(d),
+            "faiss_index": "index.faiss",
+            "faiss_rows": int(index.ntotal),
+            "faiss_row_to_node": "row_to_node.npy",
+            "node_average": "node_average.npy",
+            "encoder": {
+                "file": "encoder.onnx",
+                "inputs": [{"name": "sbev_onehot", "dtype": "float32", "shape": [-1, NUM_CLASSES, size, size]}],
+                "outputs": [{"name": "embedding", "dtype": "float32", "shape": [-1, d]}],
+            },
+            "regressor": {
+                "file": "regressor.onnx",
+                "inputs": [{"name": "node_and_embedding", "dtype": "float32", "shape": [-1, len(topo) + d]}],
+                "outputs": [{"name": "pose", "dtype": "float32", "shape": [-1, 4]}],
+            },
+            "segmenter": None,
+            "segmenter_config": None,
+            "measurement_covariance": cov.tolist(),
+            "stereo": StereoConfig(image_scale=conf.stereo_scale).model_dump(),
+            "training": {
+                **json.loads(conf.model_dump_json()),
+                "pose_scale_m": scale,
+                "covariance_frame": "vehicle (long, lat, theta)",
+                "drives": [str(p) for p in drive_paths],
+                "rig": drives[0].rig.model_dump(),
+            },
+            "metrics": metrics,
+            "timings_s": timings,
+        }
+        if seg_conf is not None:
+            manifest["segmenter"] = seg_spec or {
+                "file": "segmenter.onnx",
+                "inputs": [{"name": "image", "dtype": "float32", "shape": [-1, 3, -1, -1]}],
+                "outputs": [{"name": "logits", "dtype": "float32", "shape": [-1, NUM_CLASSES, -1, -1]}],
+            }
+            manifest["segmenter_config"] = {**json.loads(seg_conf.model_dump_json()), "model_path": "segmenter.onnx"}
+        write_bundle(staging, manifest, out)
+    return {"metrics": metrics, "timings_s": timings, "nodes": len(topo), "frames": int(len(frames.node))}
+
+
+def split_frames(drive_paths: list[Path], conf: MapBuildConfig) -> Frames:
+    """The build's frame table (nodes and the 80/20 split) for a bundle's drives, recomputed."""
+    drives = [open_drive(p) for p in drive_paths]
+    if any(d.poses_map is None for d in drives):
+        raise DatasetError("drives without poses", drive_paths[0])
+    return _frames(drives, conf)[0]

@@ -1,0 +1,108 @@
+"""Map-building configuration: typed, with named presets; the resolved config goes into the bundle."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from sbev.bev import BevSpec
+
+
+class SegmenterConf(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    input_hw: tuple[int, int] = (96, 320)
+    width: int = Field(16, ge=4)
+    epochs: int = Field(8, ge=1)
+    batch_size: int = 8
+    lr: float = 2e-3
+    max_frames: int = Field(600, ge=1, description="at most this many training frames, evenly spaced")
+
+
+class AutoencoderConf(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    width: int = Field(12, ge=4)
+    latent_channels: int = Field(8, ge=1)
+    epochs: int = Field(16, ge=1)
+    samples_per_node: int = Field(16, ge=1, description="per epoch: the same number for every node")
+    batch_size: int = 32
+    lr: float = 2e-3
+
+
+class RegressorConf(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    hidden: int = 256
+    dropout: float = Field(0.2, ge=0.0, lt=1.0)
+    epochs: int = Field(200, ge=1)
+    samples_per_node: int = 32
+    batch_size: int = 64
+    lr: float = 2e-3
+    off_by_one: float = Field(0.3, ge=0.0, le=1.0, description="share of samples labelled with a neighbouring node")
+    pool_copies: int = Field(3, ge=0, description="augmented views of each training frame encoded for the regressor")
+
+
+class AugmentConf(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    rotate_deg: float = 3.0
+    lateral_m: float = 1.0
+    longitudinal_m: float = 1.5
+    index_copies: int = Field(2, ge=0, description="augmented copies of each training frame in the index")
+
+
+class MapBuildConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    preset: str = "demo"
+    ablation: Literal["base", "avg", "aug"] = "base"
+    seed: int = 0
+    device: Literal["cpu", "cuda"] = "cpu"
+    bev: BevSpec = BevSpec(size_px=192, m_per_px=0.2)
+    topo_translation_m: float = 20.0
+    topo_heading_deg: float = 30.0
+    heldout_share: float = Field(0.2, ge=0.0, lt=1.0, description="per node, held out of training (paper: 20 %)")
+    oracle: tuple[Literal["labels", "depth"], ...] = ()
+    segmenter_config: Path | None = Field(
+        None, description="an external ONNX segmenter's config instead of training one"
+    )
+    stereo_scale: float = Field(1.0, gt=0.0, le=1.0)
+    faiss_index: str = Field("Flat", description="faiss.index_factory string: Flat, HNSW32, IVF64,Flat ...")
+    segmenter: SegmenterConf = SegmenterConf()
+    autoencoder: AutoencoderConf = AutoencoderConf()
+    regressor: RegressorConf = RegressorConf()
+    augment: AugmentConf = AugmentConf()
+    threads: int = Field(2, ge=1)
+
+
+PRESETS: dict[str, dict] = {
+    # tests: a small raster, short training, minutes on two cores
+    "tiny": dict(
+        bev=BevSpec(size_px=64, m_per_px=0.5, frames_accumulated=3),
+        topo_translation_m=10.0,
+        segmenter=SegmenterConf(input_hw=(48, 160), width=8, epochs=8, max_frames=100),
+        autoencoder=AutoencoderConf(width=8, latent_channels=16, epochs=30, samples_per_node=16),
+        regressor=RegressorConf(hidden=128, epochs=200, samples_per_node=32),
+        augment=AugmentConf(index_copies=1),
+    ),
+    # a 1 km route in at most 15 minutes on two cores: 192 px at 0.2 m covers 38 m, like the paper's 35 m
+    "demo": dict(bev=BevSpec(size_px=192, m_per_px=0.2)),
+    # the paper's sizes
+    "paper": dict(
+        bev=BevSpec(size_px=352, m_per_px=0.1),
+        autoencoder=AutoencoderConf(width=32, latent_channels=8, epochs=30, samples_per_node=32),
+        regressor=RegressorConf(epochs=300),
+        segmenter=SegmenterConf(input_hw=(192, 624), width=24, epochs=8, max_frames=2000),
+    ),
+}
+
+
+def resolve(preset: str, **overrides) -> MapBuildConfig:
+    if preset not in PRESETS:
+        from sbev.errors import ConfigError
+
+        raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    return MapBuildConfig.model_validate({**PRESETS[preset], "preset": preset, **overrides})

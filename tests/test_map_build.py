@@ -1,0 +1,271 @@
+"""Map building end to end on a tiny synthetic drive, and the bundle's validation."""
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+import tarfile
+
+import numpy as np
+import pytest
+
+from models import build as build_mod
+from models.build import BuildError, main, split_frames
+from models.config import resolve
+from sbev.bundle import BundleError, load_bundle
+from sbev.datasets import open_drive
+from sbev.geometry import angle_diff, se2_relative
+from sbev.localizer import Localizer
+from sbev.pipeline import drive_sbevs
+from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
+from sbev.sim.run import simulate
+from sbev.sim.scene import SimConfig
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    root = tmp_path_factory.mktemp("map")
+    return simulate(
+        SimConfig(route="kitti00", seed=7, vehicle="V1", length_m=150.0),
+        root / "Scene00" / "clone",
+        workers=2,
+        progress=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def bundle_path(drive, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bundle") / "tiny.tar.gz"
+    main(resolve("tiny"), [drive], out, progress=False)
+    return out
+
+
+def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
+    bundle = load_bundle(bundle_path)
+    m = bundle.manifest
+    assert m.metrics["encoder_onnx_max_abs_diff"] < 1e-4 and m.metrics["regressor_onnx_max_abs_diff"] < 1e-4
+    assert m.metrics["segmenter_onnx_max_abs_diff"] < 1e-4
+    assert m.training["preset"] == "tiny" and m.training["bev"]["size_px"] == 64  # resolved config saved
+    # the paper's same-run test, redone from the files alone: held-out frames through the camera pipeline
+    frames = split_frames([drive], resolve("tiny"))
+    d = open_drive(drive)
+    seg = OnnxSegmenter(
+        OnnxSegmenterConfig.model_validate({**m.segmenter_config, "model_path": bundle.path(m.segmenter.file)})
+    )
+    sbev = np.stack([r for _, r in drive_sbevs(d, m.bev_spec, seg, "stereo")])
+    test = np.nonzero(~frames.train)[0]
+    loc = Localizer(bundle)
+    meas = loc.localize_batch(sbev[test])
+    pred = np.array([x.node for x in meas])
+    accuracy = np.mean(pred == frames.node[test])
+    assert accuracy > 0.9
+    assert accuracy == pytest.approx(m.metrics["node_accuracy"], abs=0.03)  # ONNX agrees with torch
+    truth = se2_relative(bundle.nodes_map[frames.node[test]], d.poses_map[test])
+    fine = loc.regress(frames.node[test], loc.encode(sbev[test]))
+    mae_x, mae_y = np.abs(fine[:, 0] - truth[:, 0]).mean(), np.abs(fine[:, 1] - truth[:, 1]).mean()
+    mae_theta = np.rad2deg(np.abs(angle_diff(fine[:, 2], truth[:, 2])).mean())
+    assert mae_x == pytest.approx(m.metrics["mae_x_m"], abs=0.05)
+    assert mae_y < 1.0 and mae_theta < 5.0 and mae_x < np.abs(truth[:, 0]).mean()  # better than guessing the node
+    glob = np.array([x.pose_map for x in meas])
+    assert np.median(np.linalg.norm(glob[:, :2] - d.poses_map[test, :2], axis=1)) < 3.0
+
+
+def test_build_is_deterministic(drive, bundle_path, tmp_path):
+    again = tmp_path / "again"
+    main(resolve("tiny"), [drive], again, progress=False)
+    with tarfile.open(bundle_path) as tar:
+        first = {
+            m.name: hashlib.sha256(tar.extractfile(m).read()).hexdigest()
+            for m in tar.getmembers()
+            if m.name != "manifest.json"
+        }
+    second = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in again.iterdir() if p.name != "manifest.json"}
+    assert first == second
+
+
+def test_parity_check_refuses_a_mismatch(drive, tmp_path, monkeypatch):
+    monkeypatch.setattr(build_mod, "PARITY_TOL", -1.0)  # nothing can pass
+    with pytest.raises(BuildError, match="onnxruntime differs from torch"):
+        main(resolve("tiny"), [drive], tmp_path / "b.tar.gz", progress=False)
+    assert not (tmp_path / "b.tar.gz").exists()
+
+
+def test_builder_refuses_bad_input_early(drive, tmp_path):
+    short = simulate(SimConfig(route="kitti00", seed=7, frames=5), tmp_path / "short", progress=False)
+    with pytest.raises(BuildError, match="too short"):
+        main(resolve("tiny"), [short], tmp_path / "x.tar.gz", progress=False)
+    robot = simulate(SimConfig(route="kitti00", seed=7, rig="robot", frames=12), tmp_path / "robot", progress=False)
+    with pytest.raises(BuildError, match="camera"):
+        main(resolve("tiny"), [drive, robot], tmp_path / "x.tar.gz", progress=False)
+    still = simulate(SimConfig(route="kitti00", seed=7, frames=12, start_m=0), tmp_path / "still", progress=False)
+    with pytest.raises(BuildError, match="node"):
+        main(resolve("tiny", topo_translation_m=500.0), [still], tmp_path / "x.tar.gz", progress=False)
+    nolabels = tmp_path / "nolabels"
+    shutil.copytree(drive, nolabels)
+    shutil.rmtree(nolabels / "frames" / "classSegmentation")
+    with pytest.raises(BuildError, match="segmentation"):
+        main(resolve("tiny"), [nolabels], tmp_path / "x.tar.gz", progress=False)
+    assert not (tmp_path / "x.tar.gz").exists()
+
+
+def extracted(bundle_path, tmp_path):
+    root = tmp_path / "b"
+    root.mkdir()
+    with tarfile.open(bundle_path) as tar:
+        tar.extractall(root, filter="data")
+    return root
+
+
+def rewrite_manifest(root, **changes):
+    m = json.loads((root / "manifest.json").read_text())
+    m.update(changes)
+    (root / "manifest.json").write_text(json.dumps(m))
+    return m
+
+
+def refresh_sha(root, name):
+    m = json.loads((root / "manifest.json").read_text())
+    m["files"][name] = hashlib.sha256((root / name).read_bytes()).hexdigest()
+    (root / "manifest.json").write_text(json.dumps(m))
+
+
+def test_loading_refuses_what_does_not_match(bundle_path, tmp_path):
+    root = extracted(bundle_path, tmp_path)
+    assert load_bundle(root).manifest.faiss_rows > 0  # intact: fine
+    cases = []
+
+    def case(name, mutate, match):
+        cases.append((name, mutate, match))
+
+    case(
+        "checksum",
+        lambda r: (r / "index.faiss").write_bytes((r / "index.faiss").read_bytes()[:-1] + b"\0"),
+        "sha256 does not match",
+    )
+    case("missing", lambda r: (r / "regressor.onnx").unlink(), "differ from the manifest")
+    case("version", lambda r: rewrite_manifest(r, format_version=99), "format version 99")
+    case("dims", lambda r: rewrite_manifest(r, embedding_dim=7), "manifest says")
+    case(
+        "faiss",
+        lambda r: ((r / "index.faiss").write_bytes(b"garbage"), refresh_sha(r, "index.faiss")),
+        "not a FAISS index",
+    )
+    case(
+        "rows",
+        lambda r: (
+            np.save(
+                r / "row_to_node.npy", np.array([999] * json.loads((r / "manifest.json").read_text())["faiss_rows"])
+            ),
+            refresh_sha(r, "row_to_node.npy"),
+        ),
+        "node ids",
+    )
+    case(
+        "onnx",
+        lambda r: ((r / "encoder.onnx").write_bytes(b"not onnx"), refresh_sha(r, "encoder.onnx")),
+        "encoder is not a valid ONNX",
+    )
+    case(
+        "io",
+        lambda r: rewrite_manifest(
+            r,
+            encoder={
+                **json.loads((r / "manifest.json").read_text())["encoder"],
+                "inputs": [{"name": "nope", "dtype": "float32", "shape": [-1]}],
+            },
+        ),
+        "no input 'nope'",
+    )
+    case(
+        "covariance",
+        lambda r: rewrite_manifest(r, measurement_covariance=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]),
+        "positive-definite",
+    )
+    for name, mutate, match in cases:
+        work = tmp_path / name
+        shutil.copytree(root, work)
+        mutate(work)
+        with pytest.raises(BundleError, match=match):
+            load_bundle(work)
+
+
+def test_external_data_and_unsafe_archives_are_refused(bundle_path, tmp_path):
+    import onnx
+
+    root = extracted(bundle_path, tmp_path)
+    model = onnx.load(str(root / "regressor.onnx"))
+    onnx.save_model(
+        model,
+        str(root / "regressor.onnx"),
+        save_as_external_data=True,
+        all_tensors_to_one_file=True,
+        location="weights.bin",
+        size_threshold=0,
+    )
+    (root / "weights.bin").unlink()
+    refresh_sha(root, "regressor.onnx")
+    with pytest.raises(BundleError, match="external data"):
+        load_bundle(root)
+    evil = tmp_path / "evil.tar.gz"
+    with tarfile.open(evil, "w:gz") as tar:
+        (tmp_path / "x").write_text("x")
+        tar.add(tmp_path / "x", arcname="../escape")
+    with pytest.raises(BundleError, match="not a plain file name"):
+        load_bundle(evil)
+    link = tmp_path / "link.tar.gz"
+    with tarfile.open(link, "w:gz") as tar:
+        info = tarfile.TarInfo("manifest.json")
+        info.type = tarfile.SYMTYPE
+        info.linkname = "/etc/passwd"
+        tar.addfile(info)
+    with pytest.raises(BundleError, match="not a regular file"):
+        load_bundle(link)
+    (tmp_path / "junk.tar.gz").write_bytes(b"junk")
+    with pytest.raises(BundleError, match="not a readable tar"):
+        load_bundle(tmp_path / "junk.tar.gz")
+    assert not (tmp_path.parent / "escape").exists()
+
+
+def test_inspect_and_segeval_commands(bundle_path, drive, tmp_path):
+    def sbev(*args):
+        return subprocess.run([sys.executable, "-m", "sbev.cli.main", *map(str, args)], capture_output=True, text=True)
+
+    r = sbev("map", "inspect", bundle_path, "--png", tmp_path / "map.png")
+    assert r.returncode == 0, r.stderr
+    assert "valid" in r.stdout and "nodes" in r.stdout and (tmp_path / "map.png").stat().st_size > 10000
+    fog = simulate(
+        SimConfig(route="kitti00", seed=7, vehicle="V1", weather="fog", frames=20), tmp_path / "fog", progress=False
+    )
+    r = sbev("map", "segeval", bundle_path, drive, fog, "--every", "10", "--json", tmp_path / "seg.json")
+    assert r.returncode == 0, r.stderr
+    table = json.loads((tmp_path / "seg.json").read_text())
+    seen, unseen = table[str(drive)], table[str(fog)]
+    assert seen["weather"] == "clone" and unseen["weather"] == "fog"
+    assert 0.15 < seen["miou"] <= 1.0 and seen["pixel_accuracy"] > 0.6 and 0.0 <= unseen["miou"] <= 1.0
+    r = sbev("map", "build", tmp_path / "nothing", "--out", tmp_path / "x.tar.gz", "--preset", "tiny")
+    assert r.returncode == 1 and "not found" in r.stderr
+
+
+def test_external_onnx_segmenter_goes_into_the_bundle(drive, tmp_path):
+    from models.config import AutoencoderConf, RegressorConf
+    from sbev.labels import CITYSCAPES_NAMES
+    from tests.test_segmentation import conv_segmenter
+
+    weights = np.zeros((19, 3))
+    weights[CITYSCAPES_NAMES.index("road"), :] = 1.0  # a "model" that calls everything road
+    conv_segmenter(tmp_path / "city.onnx", weights)
+    (tmp_path / "city.json").write_text(json.dumps({"model_path": "city.onnx", "label_set": "cityscapes"}))
+    quick = resolve(
+        "tiny",
+        segmenter_config=tmp_path / "city.json",
+        autoencoder=AutoencoderConf(width=8, latent_channels=16, epochs=1, samples_per_node=4),
+        regressor=RegressorConf(hidden=32, epochs=2, samples_per_node=4),
+    )
+    out = tmp_path / "ext"
+    main(quick, [drive], out, progress=False)
+    m = load_bundle(out).manifest
+    assert m.segmenter is not None and m.segmenter.inputs[0].name == "image"
+    assert m.segmenter_config["label_set"] == "cityscapes" and m.segmenter_config["model_path"] == "segmenter.onnx"
+    assert "segmenter_train_frames" not in m.metrics  # not trained: the user's model
+    assert (load_bundle(out).node_average() == 1).mean() > 0.05  # everything it saw was 'road'
