@@ -3,8 +3,6 @@
 import hashlib
 import json
 import shutil
-import subprocess
-import sys
 import tarfile
 
 import numpy as np
@@ -21,6 +19,7 @@ from sbev.pipeline import drive_sbevs
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
 from sbev.sim.run import simulate
 from sbev.sim.scene import SimConfig
+from tests.test_cli import sbev
 
 
 @pytest.fixture(scope="module")
@@ -228,22 +227,18 @@ def test_external_data_and_unsafe_archives_are_refused(bundle_path, tmp_path):
 
 
 def test_inspect_and_segeval_commands(bundle_path, drive, tmp_path):
-    def sbev(*args):
-        return subprocess.run([sys.executable, "-m", "sbev.cli.main", *map(str, args)], capture_output=True, text=True)
-
     r = sbev("map", "inspect", bundle_path, "--png", tmp_path / "map.png")
-    assert r.returncode == 0, r.stderr
     assert "valid" in r.stdout and "nodes" in r.stdout and (tmp_path / "map.png").stat().st_size > 10000
     fog = simulate(
         SimConfig(route="kitti00", seed=7, vehicle="V1", weather="fog", frames=20), tmp_path / "fog", progress=False
     )
-    r = sbev("map", "segeval", bundle_path, drive, fog, "--every", "10", "--json", tmp_path / "seg.json")
+    r = sbev("map", "segeval", bundle_path, drive, fog, "--every", "10", "--json", tmp_path / "seg.json", check=False)
     assert r.returncode == 0, r.stderr
     table = json.loads((tmp_path / "seg.json").read_text())
     seen, unseen = table[str(drive)], table[str(fog)]
     assert seen["weather"] == "clone" and unseen["weather"] == "fog"
     assert 0.15 < seen["miou"] <= 1.0 and seen["pixel_accuracy"] > 0.6 and 0.0 <= unseen["miou"] <= 1.0
-    r = sbev("map", "build", tmp_path / "nothing", "--out", tmp_path / "x.tar.gz", "--preset", "tiny")
+    r = sbev("map", "build", tmp_path / "nothing", "--out", tmp_path / "x.tar.gz", "--preset", "tiny", check=False)
     assert r.returncode == 1 and "not found" in r.stderr
 
 

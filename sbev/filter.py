@@ -1,0 +1,189 @@
+"""The per-session localization filter (paper III-F): state [x_m, y_m, theta_rad] in the map frame.
+
+Prediction from INS velocities with a unicycle model, process noise growing with dt; updates from
+S-BEV measurements (covariance from the bundle, given in the vehicle frame) and GNSS fixes (their own
+sigma), through filterpy's EKF update (Joseph-form covariance) with a wrapped heading innovation.
+Every update is gated by its Mahalanobis distance against H P H' + R; rejections are counted.
+The whole state serialises to bytes and back exactly, without pickle.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from sbev.errors import SbevError
+from sbev.geometry import wrap_angle
+
+CHI2_99 = {2: 9.210, 3: 11.345}  # chi-square 99 % quantiles by degrees of freedom
+_MAGIC = b"SBEVKF1\0"
+
+
+class FilterError(SbevError):
+    """Input the filter refuses: non-finite values, time going backwards, no initialisation."""
+
+
+@dataclass
+class FilterConfig:
+    speed_sigma_mps: float = 0.3  # process noise, per sqrt(second)
+    yaw_rate_sigma_radps: float = 0.02
+    lateral_sigma_mps: float = 0.1
+    gate_chi2: dict[int, float] = field(default_factory=lambda: dict(CHI2_99))
+    init_sigma_xy_m: float = 10.0
+    init_sigma_theta_rad: float = 0.5
+
+
+def _finite(name: str, *values) -> None:
+    for v in values:
+        if not np.all(np.isfinite(np.asarray(v, dtype=np.float64))):
+            raise FilterError(f"{name}: NaN or infinite value")
+
+
+def _residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
+    y = z - hx
+    if len(y) == 3:
+        y[2] = wrap_angle(y[2])
+    return y
+
+
+class LocalizationFilter:
+    """One session's filter. Not thread-safe: the service serialises a session's frames."""
+
+    def __init__(self, config: FilterConfig | None = None):
+        self.config = config or FilterConfig()
+        self._ekf = ExtendedKalmanFilter(dim_x=3, dim_z=3)
+        self.initialised = False
+        self.t_s: float | None = None
+        self.updates = 0
+        self.rejected = 0
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._ekf.x.ravel().copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._ekf.P.copy()
+
+    def _advance(self, t_s: float) -> float:
+        _finite("timestamp", t_s)
+        if self.t_s is not None and t_s < self.t_s:
+            raise FilterError(f"timestamp {t_s:.6f} s goes back from {self.t_s:.6f} s")
+        dt = 0.0 if self.t_s is None else t_s - self.t_s
+        self.t_s = float(t_s)
+        return dt
+
+    def _init(self, x: np.ndarray, sigma_xy: float, sigma_theta: float) -> None:
+        self._ekf.x = np.asarray(x, dtype=np.float64).reshape(3, 1)
+        self._ekf.x[2, 0] = wrap_angle(self._ekf.x[2, 0])
+        self._ekf.P = np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
+        self.initialised = True
+
+    def predict(self, t_s: float, speed_mps: float, yaw_rate_radps: float) -> None:
+        """Move the state to ``t_s`` with the velocities measured since the last step."""
+        _finite("velocities", speed_mps, yaw_rate_radps)
+        dt = self._advance(t_s)
+        if not self.initialised or dt == 0.0:
+            return
+        c = self.config
+        x, y, th = self._ekf.x.ravel()
+        mid = th + 0.5 * yaw_rate_radps * dt
+        self._ekf.x = np.array(
+            [
+                [x + speed_mps * dt * np.cos(mid)],
+                [y + speed_mps * dt * np.sin(mid)],
+                [wrap_angle(th + yaw_rate_radps * dt)],
+            ]
+        )
+        F = np.array(
+            [[1.0, 0.0, -speed_mps * dt * np.sin(mid)], [0.0, 1.0, speed_mps * dt * np.cos(mid)], [0.0, 0.0, 1.0]]
+        )
+        R = np.array([[np.cos(mid), -np.sin(mid)], [np.sin(mid), np.cos(mid)]])
+        q_xy = R @ np.diag([c.speed_sigma_mps**2, c.lateral_sigma_mps**2]) @ R.T * dt
+        Q = np.zeros((3, 3))
+        Q[:2, :2] = q_xy
+        Q[2, 2] = c.yaw_rate_sigma_radps**2 * dt
+        self._ekf.P = F @ self._ekf.P @ F.T + Q
+
+    def _gated_update(self, z: np.ndarray, H: np.ndarray, R: np.ndarray) -> bool:
+        hx = H @ self._ekf.x
+        y = _residual(z.reshape(-1, 1).copy(), hx)
+        S = H @ self._ekf.P @ H.T + R
+        d2 = (y.T @ np.linalg.solve(S, y)).item()
+        if d2 > self.config.gate_chi2[len(z)]:
+            self.rejected += 1
+            return False
+        self._ekf.update(z.reshape(-1, 1), lambda _x: H, lambda x: H @ x, R=R, residual=_residual)
+        self._ekf.x[2, 0] = wrap_angle(self._ekf.x[2, 0])
+        self.updates += 1
+        return True
+
+    def update_pose(self, t_s: float, pose_map: np.ndarray, cov_vehicle: np.ndarray) -> bool:
+        """An S-BEV measurement (x, y, theta) with its covariance in the vehicle frame
+        (longitudinal, lateral, heading). Returns False when gated out."""
+        pose_map = np.asarray(pose_map, dtype=np.float64)
+        cov_vehicle = np.asarray(cov_vehicle, dtype=np.float64)
+        _finite("measurement", pose_map, cov_vehicle)
+        self._advance(t_s)
+        c, s = np.cos(pose_map[2]), np.sin(pose_map[2])
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        R = rot @ cov_vehicle @ rot.T
+        if not self.initialised:
+            self._init(pose_map, self.config.init_sigma_xy_m, self.config.init_sigma_theta_rad)
+        return self._gated_update(pose_map, np.eye(3), R)
+
+    def update_gnss(self, t_s: float, xy_m: np.ndarray, sigma_m: float) -> bool:
+        xy_m = np.asarray(xy_m, dtype=np.float64)
+        _finite("gnss", xy_m, sigma_m)
+        if sigma_m <= 0:
+            raise FilterError("gnss sigma must be positive")
+        self._advance(t_s)
+        if not self.initialised:
+            self._init(np.array([xy_m[0], xy_m[1], 0.0]), max(sigma_m, self.config.init_sigma_xy_m), np.pi)
+            return True
+        H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        return self._gated_update(xy_m, H, np.eye(2) * sigma_m**2)
+
+    def to_bytes(self) -> bytes:
+        """Exact state: a JSON header (counters, config) and the float64 arrays, bit for bit."""
+        header = json.dumps(
+            {
+                "initialised": self.initialised,
+                "t_s": self.t_s,
+                "updates": self.updates,
+                "rejected": self.rejected,
+                "config": {k: v for k, v in self.config.__dict__.items() if k != "gate_chi2"},
+                "gate_chi2": {str(k): v for k, v in self.config.gate_chi2.items()},
+            }
+        ).encode()
+        arrays = np.concatenate([self._ekf.x.ravel(), self._ekf.P.ravel()]).astype("<f8").tobytes()
+        return _MAGIC + struct.pack("<I", len(header)) + header + arrays
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> LocalizationFilter:
+        if not data.startswith(_MAGIC) or len(data) < len(_MAGIC) + 4:
+            raise FilterError("not a serialised filter state")
+        (n,) = struct.unpack("<I", data[len(_MAGIC) : len(_MAGIC) + 4])
+        start = len(_MAGIC) + 4
+        try:
+            head = json.loads(data[start : start + n])
+        except ValueError:
+            raise FilterError("corrupt filter state header") from None
+        arrays = np.frombuffer(data[start + n :], dtype="<f8")
+        if arrays.size != 12:
+            raise FilterError("corrupt filter state arrays")
+        cfg = FilterConfig(**head["config"], gate_chi2={int(k): v for k, v in head["gate_chi2"].items()})
+        f = cls(cfg)
+        f.initialised, f.t_s, f.updates, f.rejected = (
+            head["initialised"],
+            head["t_s"],
+            head["updates"],
+            head["rejected"],
+        )
+        f._ekf.x = arrays[:3].reshape(3, 1).copy()
+        f._ekf.P = arrays[3:].reshape(3, 3).copy()
+        return f

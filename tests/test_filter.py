@@ -1,0 +1,90 @@
+import numpy as np
+import pytest
+
+from sbev.filter import FilterError, LocalizationFilter
+
+COV = np.diag([0.3**2, 0.1**2, np.deg2rad(1.0) ** 2])
+
+
+def drive(n=200, v=10.0, w=0.02, dt=0.1, heading=0.0):
+    """Ground truth of a constant-velocity, constant-turn drive."""
+    poses = np.zeros((n, 3))
+    poses[0, 2] = heading
+    for k in range(1, n):
+        th = poses[k - 1, 2] + 0.5 * w * dt
+        poses[k] = poses[k - 1] + [v * dt * np.cos(th), v * dt * np.sin(th), w * dt]
+    return poses, np.arange(n) * dt
+
+
+def test_constant_velocity_drive_converges_from_a_bad_start():
+    rng = np.random.default_rng(0)
+    truth, t = drive(heading=1.0)
+    f = LocalizationFilter()
+    f.update_gnss(t[0], truth[0, :2] + [8.0, -6.0], 10.0)  # a poor first fix, heading unknown
+    start_error = np.hypot(*(f.x[:2] - truth[0, :2]))
+    errors = []
+    for k in range(1, len(t)):
+        f.predict(t[k], 10.0 + rng.normal(0, 0.05), 0.02 + rng.normal(0, 0.002))
+        n_long, n_lat, n_th = rng.normal(0, np.sqrt(np.diag(COV)))  # noise as COV states it, vehicle frame
+        c, s = np.cos(truth[k, 2]), np.sin(truth[k, 2])
+        noisy = truth[k] + [c * n_long - s * n_lat, s * n_long + c * n_lat, n_th]
+        f.update_pose(t[k], noisy, COV)
+        errors.append(np.hypot(*(f.x[:2] - truth[k, :2])))
+    assert start_error > 5.0 and np.mean(errors[-50:]) < 0.25
+    assert abs(np.angle(np.exp(1j * (f.x[2] - truth[-1, 2])))) < np.deg2rad(2)
+    assert np.all(np.linalg.eigvalsh(f.P) > 0)
+    assert f.rejected <= 2
+
+
+def test_wrong_measurement_is_gated_and_counted():
+    truth, t = drive(50)
+    f = LocalizationFilter()
+    f.update_pose(t[0], truth[0], COV)
+    for k in range(1, 40):
+        f.predict(t[k], 10.0, 0.02)
+        f.update_pose(t[k], truth[k], COV)
+    before = f.x.copy()
+    f.predict(t[40], 10.0, 0.02)
+    assert f.update_pose(t[40], truth[40] + [50.0, 0.0, 0.0], COV) is False
+    assert f.rejected == 1 and np.hypot(*(f.x[:2] - truth[40, :2])) < 0.5
+    assert not f.update_gnss(t[40], truth[40, :2] + [0, 50.0], 2.0) and f.rejected == 2
+    assert np.linalg.norm(before[:2] - f.x[:2]) < 2.0
+
+
+def test_heading_innovation_wraps():
+    f = LocalizationFilter()
+    f.update_pose(0.0, [0.0, 0.0, np.pi - 0.01], COV)
+    assert f.update_pose(0.1, [0.0, 0.0, -np.pi + 0.01], COV)  # 0.02 rad apart, not 2 pi
+    assert abs(abs(f.x[2]) - np.pi) < 0.02
+
+
+def test_serialisation_round_trips_exactly():
+    truth, t = drive(20)
+    f = LocalizationFilter()
+    f.update_gnss(t[0], truth[0, :2], 2.0)
+    for k in range(1, 20):
+        f.predict(t[k], 10.0, 0.02)
+        f.update_pose(t[k], truth[k] + 0.1, COV)
+    g = LocalizationFilter.from_bytes(f.to_bytes())
+    assert np.array_equal(g.x, f.x) and np.array_equal(g.P, f.P)
+    assert (g.t_s, g.updates, g.rejected, g.initialised) == (f.t_s, f.updates, f.rejected, f.initialised)
+    f.predict(2.0, 10.0, 0.0)
+    g.predict(2.0, 10.0, 0.0)
+    assert np.array_equal(g.x, f.x)
+    with pytest.raises(FilterError, match="not a serialised"):
+        LocalizationFilter.from_bytes(b"garbage")
+
+
+def test_bad_input_is_refused_and_changes_nothing():
+    f = LocalizationFilter()
+    f.update_pose(1.0, [0.0, 0.0, 0.0], COV)
+    state = f.to_bytes()
+    with pytest.raises(FilterError, match="goes back"):
+        f.predict(0.5, 1.0, 0.0)
+    with pytest.raises(FilterError, match="NaN"):
+        f.update_pose(2.0, [np.nan, 0, 0], COV)
+    with pytest.raises(FilterError, match="NaN"):
+        f.predict(2.0, np.inf, 0.0)
+    with pytest.raises(FilterError, match="sigma"):
+        f.update_gnss(2.0, [0, 0], 0.0)
+    assert f.to_bytes() == state
