@@ -32,7 +32,7 @@ from sbev.geometry import angle_diff, se2_compose, se2_inverse, se2_relative
 from sbev.labels import SBEV_CLASSES
 from sbev.localizer import one_hot, rel_pose_from_output
 from sbev.pipeline import drive_sbevs
-from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
+from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig, read_segmenter_config
 from sbev.stereo import StereoConfig
 from sbev.topo import TopoConfig, build_topo_map
 
@@ -207,18 +207,9 @@ def _external_segmenter(config_path: Path, staging: Path, threads: int) -> tuple
 
     import onnxruntime as ort
 
-    try:
-        raw = json.loads(Path(config_path).read_text())
-    except (OSError, ValueError) as exc:
-        raise BuildError(f"{config_path}: cannot read segmenter config ({exc})") from None
-    model = Path(raw.get("model_path", ""))
-    model = model if model.is_absolute() else Path(config_path).parent / model
-    if not model.is_file():
-        raise BuildError(f"{config_path}: segmenter model {model} not found")
-    shutil.copyfile(model, staging / "segmenter.onnx")
-    conf = OnnxSegmenterConfig.model_validate(
-        {**raw, "model_path": staging / "segmenter.onnx", "intra_op_threads": threads}
-    )
+    user = read_segmenter_config(config_path)
+    shutil.copyfile(user.model_path, staging / "segmenter.onnx")
+    conf = user.model_copy(update={"model_path": staging / "segmenter.onnx", "intra_op_threads": threads})
     session = ort.InferenceSession(str(staging / "segmenter.onnx"), providers=["CPUExecutionProvider"])
 
     def spec(values) -> list[dict]:

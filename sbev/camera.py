@@ -44,6 +44,13 @@ class CameraMount(BaseModel):
     forward_m: float = Field(0.0, description="ahead of the vehicle origin")
     lateral_m: float = Field(0.0, description="left of the vehicle origin")
 
+    def vehicles_from_camera_ground(self, camera_ground_poses: np.ndarray) -> np.ndarray:
+        """Vehicle ground poses (N, 3) from the left camera's ground poses, undoing the mounting's
+        forward / lateral offset and yaw."""
+        from sbev.geometry import se2_compose, se2_inverse
+
+        return se2_compose(camera_ground_poses, se2_inverse(np.array([self.forward_m, self.lateral_m, self.yaw_rad])))
+
     def vehicle_from_camera(self) -> np.ndarray:
         """4x4 transform taking left-camera optical coordinates to the vehicle frame."""
         rot = _rot_z(self.yaw_rad) @ _rot_y(self.pitch_rad) @ _rot_x(self.roll_rad) @ VEHICLE_FROM_OPTICAL

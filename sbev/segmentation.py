@@ -102,6 +102,24 @@ class OnnxSegmenterConfig(BaseModel):
         return self
 
 
+def read_segmenter_config(path: Path, **overrides) -> OnnxSegmenterConfig:
+    """An :class:`OnnxSegmenterConfig` from a JSON file; a relative ``model_path`` is relative to it."""
+    import json
+
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise SegmentationError(f"{path}: cannot read segmenter config ({exc})") from None
+    if not isinstance(raw, dict):
+        raise SegmentationError(f"{path}: a segmenter config is a JSON object")
+    model = Path(raw.get("model_path", ""))
+    raw["model_path"] = model if model.is_absolute() else path.parent / model
+    if not Path(raw["model_path"]).is_file():
+        raise SegmentationError(f"{path}: segmenter model {raw['model_path']} not found")
+    return OnnxSegmenterConfig.model_validate({**raw, **overrides})
+
+
 class OnnxSegmenter:
     """Runs an ONNX segmentation model and maps its classes to S-BEV ids."""
 

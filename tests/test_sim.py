@@ -108,11 +108,9 @@ def test_traffic_is_rendered_labelled_and_dropped_by_the_pipeline():
     a = scene.traffic.at(scene.centreline, scene.world.config, 0.0, np.array([1e9, 1e9]), 500.0, 300.0)
     b = scene.traffic.at(scene.centreline, scene.world.config, 5.0, np.array([1e9, 1e9]), 500.0, 300.0)
     assert len(a.verts) and not np.allclose(a.verts[0], b.verts[0])
-    from sbev.labels import VKITTI2_TO_SBEV, lookup_table
-    from sbev.sim.classes import WORLD_CLASS_NAMES
+    from sbev.sim.preview import WORLD_TO_SBEV
 
-    lut = lookup_table(list(WORLD_CLASS_NAMES), VKITTI2_TO_SBEV)
-    assert all(lut[c] == 0 for c in DYNAMIC)
+    assert all(WORLD_TO_SBEV[c] == 0 for c in DYNAMIC)
 
 
 def world_points(scene, k, classes):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from tqdm import tqdm
@@ -12,7 +11,7 @@ from sbev.datasets import open_drive
 from sbev.errors import ConfigError, SbevError
 from sbev.io import atomic_write_json, write_png
 from sbev.pipeline import drive_sbevs
-from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
+from sbev.segmentation import OnnxSegmenter, read_segmenter_config
 from sbev.stereo import StereoConfig
 
 
@@ -21,13 +20,7 @@ def _segmenter(drive, config_path: Path | None):
         if not hasattr(drive, "label_segmenter"):
             raise ConfigError(f"{drive.root}: this drive has no label images; pass --segmenter CONFIG.json")
         return drive.label_segmenter(), {"kind": "label_image"}
-    try:
-        raw = json.loads(Path(config_path).read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{config_path}: cannot read segmenter config: {exc}") from None
-    if "model_path" in raw and not Path(raw["model_path"]).is_absolute():
-        raw["model_path"] = str(Path(config_path).parent / raw["model_path"])
-    config = OnnxSegmenterConfig.model_validate(raw)
+    config = read_segmenter_config(config_path)
     return OnnxSegmenter(config), {"kind": "onnx", **config.model_dump(mode="json")}
 
 

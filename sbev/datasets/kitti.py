@@ -13,7 +13,7 @@ from sbev.camera import CameraMount, read_kitti_calib, with_image_size
 from sbev.datasets.drive import Drive, read_rgb
 from sbev.datasets.sensors import read_gnss, read_ins, read_table, read_times
 from sbev.errors import DatasetError
-from sbev.geometry import ground_pose_from_camworld, se2_compose, se2_inverse
+from sbev.geometry import ground_pose_from_camworld
 
 
 def is_kitti_sequence(path: Path) -> bool:
@@ -36,8 +36,7 @@ def read_kitti_poses(path: Path) -> np.ndarray:
 def kitti_ground_poses(path: Path, mount: CameraMount | None = None) -> np.ndarray:
     """Vehicle ground poses (N, 3) from a KITTI poses file, the camera offset by its mounting."""
     cam = ground_pose_from_camworld(read_kitti_poses(path))
-    mount = mount or CameraMount()
-    return se2_compose(cam, se2_inverse(np.array([mount.forward_m, mount.lateral_m, mount.yaw_rad])))
+    return (mount or CameraMount()).vehicles_from_camera_ground(cam)
 
 
 class KittiDrive(Drive):

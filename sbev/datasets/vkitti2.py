@@ -36,7 +36,7 @@ from sbev.datasets.sensors import (
     read_times,
 )
 from sbev.errors import DatasetError
-from sbev.geometry import MAP_FROM_CAMWORLD, as_poses, ground_pose_from_camworld, se2_compose, se2_inverse
+from sbev.geometry import MAP_FROM_CAMWORLD, as_poses, ground_pose_from_camworld
 from sbev.io import atomic_write_text
 from sbev.segmentation import LabelImageSegmenter
 
@@ -103,10 +103,6 @@ _CAMWORLD_FROM_MAP = np.eye(4)
 _CAMWORLD_FROM_MAP[:3, :3] = MAP_FROM_CAMWORLD.T
 
 
-def _mount_offset(mount: CameraMount) -> np.ndarray:
-    return np.array([mount.forward_m, mount.lateral_m, mount.yaw_rad])
-
-
 class VKitti2Drive(Drive):
     kind = "vkitti2"
 
@@ -152,7 +148,7 @@ class VKitti2Drive(Drive):
         )
         world_from_cam = np.stack([np.linalg.inv(extr[(f, 0)]) for f in frames])
         cam_ground = ground_pose_from_camworld(world_from_cam)
-        poses = se2_compose(cam_ground, se2_inverse(_mount_offset(rig.mount)))
+        poses = rig.mount.vehicles_from_camera_ground(cam_ground)
         times = root / "times.txt"
         if times.is_file():
             timestamps = read_times(times)
