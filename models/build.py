@@ -414,7 +414,10 @@ def _evaluate(encoder, reg, index, row_to_node, sbev, frames: Frames, nodes_map,
     fine = regress(true_node)
     est = se2_compose(nodes_map[pred_node], regress(pred_node))
     err_vehicle = se2_relative(frames.poses_map[test], est)  # error in the true vehicle frame: long, lat, theta
-    cov = np.cov(err_vehicle.T) + np.diag([1e-4, 1e-4, 1e-6])
+    # the measurement noise the filter assumes: frames matched to their node (a wrong node is an
+    # outlier the filter's gate rejects, not noise to average in)
+    right = pred_node == true_node
+    cov = np.cov(err_vehicle[right if right.sum() >= 3 else slice(None)].T) + np.diag([1e-4, 1e-4, 1e-6])
     metrics = {
         "heldout_frames": int(len(test)),
         "node_accuracy": float(np.mean(pred_node == true_node)),

@@ -115,6 +115,18 @@ class Bundle:
     def row_to_node(self) -> np.ndarray:
         return np.load(self.path(self.manifest.faiss_row_to_node), allow_pickle=False)
 
+    def segmenter(self, intra_op_threads: int | None = None):
+        """The bundle's ONNX segmenter, or None for a map built on ground-truth labels."""
+        from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
+
+        m = self.manifest
+        if m.segmenter is None or m.segmenter_config is None:
+            return None
+        fields = {**m.segmenter_config, "model_path": self.path(m.segmenter.file)}
+        if intra_op_threads is not None:
+            fields["intra_op_threads"] = intra_op_threads
+        return OnnxSegmenter(OnnxSegmenterConfig.model_validate(fields))
+
     def node_average(self) -> np.ndarray | None:
         name = self.manifest.node_average
         return None if name is None else np.load(self.path(name), allow_pickle=False)

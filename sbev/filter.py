@@ -35,6 +35,12 @@ class FilterConfig:
     gate_chi2: dict[int, float] = field(default_factory=lambda: dict(CHI2_99))
     init_sigma_xy_m: float = 10.0
     init_sigma_theta_rad: float = 0.5
+    # GNSS fixes rejected this many times in a row mean the state has drifted off (a wrong
+    # measurement accepted early, say): restart from the fix instead of trusting the state forever
+    gnss_reset_after: int = 5
+    # fixes arrive at the camera rate with a slowly drifting bias: they are not independent, so
+    # each one counts for less than its own sigma says
+    gnss_sigma_scale: float = 3.0
 
 
 def _finite(name: str, *values) -> None:
@@ -60,6 +66,9 @@ class LocalizationFilter:
         self.t_s: float | None = None
         self.updates = 0
         self.rejected = 0
+        self.rejected_in_row = 0  # S-BEV measurements gated out since the last accepted one
+        self.gnss_rejected_in_row = 0
+        self.resets = 0
 
     @property
     def x(self) -> np.ndarray:
@@ -69,10 +78,14 @@ class LocalizationFilter:
     def P(self) -> np.ndarray:
         return self._ekf.P.copy()
 
-    def _advance(self, t_s: float) -> float:
+    def check_time(self, t_s: float) -> None:
+        """Refuse a timestamp that is not finite or goes back, without changing anything."""
         _finite("timestamp", t_s)
         if self.t_s is not None and t_s < self.t_s:
             raise FilterError(f"timestamp {t_s:.6f} s goes back from {self.t_s:.6f} s")
+
+    def _advance(self, t_s: float) -> float:
+        self.check_time(t_s)
         dt = 0.0 if self.t_s is None else t_s - self.t_s
         self.t_s = float(t_s)
         return dt
@@ -134,7 +147,9 @@ class LocalizationFilter:
         R = rot @ cov_vehicle @ rot.T
         if not self.initialised:
             self._init(pose_map, self.config.init_sigma_xy_m, self.config.init_sigma_theta_rad)
-        return self._gated_update(pose_map, np.eye(3), R)
+        accepted = self._gated_update(pose_map, np.eye(3), R)
+        self.rejected_in_row = 0 if accepted else self.rejected_in_row + 1
+        return accepted
 
     def update_gnss(self, t_s: float, xy_m: np.ndarray, sigma_m: float) -> bool:
         xy_m = np.asarray(xy_m, dtype=np.float64)
@@ -146,7 +161,15 @@ class LocalizationFilter:
             self._init(np.array([xy_m[0], xy_m[1], 0.0]), max(sigma_m, self.config.init_sigma_xy_m), np.pi)
             return True
         H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-        return self._gated_update(xy_m, H, np.eye(2) * sigma_m**2)
+        accepted = self._gated_update(xy_m, H, np.eye(2) * (sigma_m * self.config.gnss_sigma_scale) ** 2)
+        self.gnss_rejected_in_row = 0 if accepted else self.gnss_rejected_in_row + 1
+        if self.gnss_rejected_in_row >= self.config.gnss_reset_after:
+            theta = self._ekf.x[2, 0]
+            self._init(np.array([xy_m[0], xy_m[1], theta]), max(sigma_m, self.config.init_sigma_xy_m), 0.5)
+            self.gnss_rejected_in_row = 0
+            self.rejected_in_row = 0
+            self.resets += 1
+        return accepted
 
     def to_bytes(self) -> bytes:
         """Exact state: a JSON header (counters, config) and the float64 arrays, bit for bit."""
@@ -156,6 +179,9 @@ class LocalizationFilter:
                 "t_s": self.t_s,
                 "updates": self.updates,
                 "rejected": self.rejected,
+                "rejected_in_row": self.rejected_in_row,
+                "gnss_rejected_in_row": self.gnss_rejected_in_row,
+                "resets": self.resets,
                 "config": {k: v for k, v in self.config.__dict__.items() if k != "gate_chi2"},
                 "gate_chi2": {str(k): v for k, v in self.config.gate_chi2.items()},
             }
@@ -184,6 +210,9 @@ class LocalizationFilter:
             head["updates"],
             head["rejected"],
         )
+        f.rejected_in_row = int(head.get("rejected_in_row", 0))
+        f.gnss_rejected_in_row = int(head.get("gnss_rejected_in_row", 0))
+        f.resets = int(head.get("resets", 0))
         f._ekf.x = arrays[:3].reshape(3, 1).copy()
         f._ekf.P = arrays[3:].reshape(3, 3).copy()
         return f

@@ -60,10 +60,12 @@ def drive_sbevs(
     depth: DepthSource = "stereo",
     stereo: StereoConfig | None = None,
     frames: range | None = None,
+    odometry: str = "auto",
 ) -> Iterator[tuple[int, np.ndarray]]:
-    """(frame index, accumulated S-BEV) for each frame of a drive, in order."""
+    """(frame index, accumulated S-BEV) for each frame of a drive, in order. ``odometry`` as in
+    :meth:`Drive.odometry_poses` (``ins`` for a test drive: no ground truth in the S-BEV)."""
     pipeline = FramePipeline(drive.rig, spec, segmenter, stereo)
-    odometry = drive.odometry_poses()
+    odometry_poses = drive.odometry_poses(odometry)
     accumulator = BevAccumulator(spec)
     label_images = getattr(drive, "gt_label_image", None)
     for i in frames or range(len(drive)):
@@ -81,4 +83,4 @@ def drive_sbevs(
                 raise DatasetError(f"frame {i} has no class segmentation image", drive.root)
         right = drive.right_rgb(i) if depth == "stereo" else None
         pts = pipeline.points(drive.left_rgb(i), right, seg_input, gt_depth)
-        yield i, accumulator.push(pts, odometry[i])
+        yield i, accumulator.push(pts, odometry_poses[i])

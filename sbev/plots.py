@@ -15,7 +15,7 @@ from sbev.labels import SBEV_CLASSES, ClassTable  # noqa: E402
 from sbev.topo import TopoMap  # noqa: E402
 
 
-def _save(fig: plt.Figure, path: Path) -> None:
+def save_figure(fig: plt.Figure, path: Path) -> None:
     import io
 
     buf = io.BytesIO()
@@ -35,7 +35,7 @@ def plot_topo_map(path: Path, poses_map: np.ndarray, topo: TopoMap, node_of_fram
     c = topo.config
     ax.set_title(f"{title}: {len(topo)} nodes ({c.translation_m:g} m / {c.heading_deg:g} deg)")
     ax.legend(loc="best")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_disparity(path: Path, left_rgb: np.ndarray, disparity_px: np.ndarray, valid: np.ndarray, title: str) -> None:
@@ -48,7 +48,7 @@ def plot_disparity(path: Path, left_rgb: np.ndarray, disparity_px: np.ndarray, v
     fig.colorbar(im, ax=axes[1], label="disparity [px]")
     for ax in axes:
         ax.axis("off")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_sbev(path: Path, raster: np.ndarray, m_per_px: float, title: str, table: ClassTable = SBEV_CLASSES) -> None:
@@ -62,7 +62,7 @@ def plot_sbev(path: Path, raster: np.ndarray, m_per_px: float, title: str, table
     handles = [plt.Rectangle((0, 0), 1, 1, color=np.array(table.colors_rgb[i]) / 255.0) for i in present]
     ax.legend(handles, [table.names[i] for i in present], loc="upper right", fontsize=7)
     ax.set_title(title)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_bundle(path: Path, bundle, panels: int = 4) -> None:
@@ -100,4 +100,4 @@ def plot_bundle(path: Path, bundle, panels: int = 4) -> None:
         )
         sub.set_title(f"node {k} average", fontsize=9)
         sub.tick_params(labelsize=7)
-    _save(fig, path)
+    save_figure(fig, path)

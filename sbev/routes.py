@@ -87,3 +87,12 @@ def load_route(spec: str | Path) -> Route:
         poses, times = read_tum(path)
         return _localise(path.stem, poses, times)
     raise DatasetError(f"expected 12 columns (KITTI poses) or 8 (TUM), found {len(first)}", path, 1)
+
+
+def tum_text(timestamps_s: np.ndarray, poses_map: np.ndarray) -> str:
+    """A TUM trajectory (``t x y z qx qy qz qw``, z = 0, yaw about z), what ``read_tum`` and the
+    ``evo`` tools read."""
+    lines = ["# timestamp x y z qx qy qz qw"]
+    for t, (x, y, th) in zip(timestamps_s, poses_map, strict=True):
+        lines.append(f"{t:.6f} {x:.4f} {y:.4f} 0.0 0.0 0.0 {np.sin(th / 2):.8f} {np.cos(th / 2):.8f}")
+    return "\n".join(lines) + "\n"

@@ -67,7 +67,8 @@ def test_serialisation_round_trips_exactly():
         f.update_pose(t[k], truth[k] + 0.1, COV)
     g = LocalizationFilter.from_bytes(f.to_bytes())
     assert np.array_equal(g.x, f.x) and np.array_equal(g.P, f.P)
-    assert (g.t_s, g.updates, g.rejected, g.initialised) == (f.t_s, f.updates, f.rejected, f.initialised)
+    counters = ("t_s", "updates", "rejected", "rejected_in_row", "gnss_rejected_in_row", "resets", "initialised")
+    assert [getattr(g, c) for c in counters] == [getattr(f, c) for c in counters]
     f.predict(2.0, 10.0, 0.0)
     g.predict(2.0, 10.0, 0.0)
     assert np.array_equal(g.x, f.x)
@@ -88,3 +89,15 @@ def test_bad_input_is_refused_and_changes_nothing():
     with pytest.raises(FilterError, match="sigma"):
         f.update_gnss(2.0, [0, 0], 0.0)
     assert f.to_bytes() == state
+
+
+def test_a_state_gnss_keeps_contradicting_is_restarted_from_the_fix():
+    truth, t = drive(60)
+    f = LocalizationFilter()
+    f.update_pose(t[0], truth[0] + [25.0, 0.0, 0.0], COV)  # a wrong first measurement, taken as truth
+    for k in range(1, 60):
+        f.predict(t[k], 10.0, 0.02)
+        f.update_gnss(t[k], truth[k, :2], 1.5)
+    assert f.resets >= 1 and f.rejected >= f.config.gnss_reset_after
+    assert np.hypot(*(f.x[:2] - truth[-1, :2])) < 3.0  # back on the fixes
+    assert f.gnss_rejected_in_row < f.config.gnss_reset_after

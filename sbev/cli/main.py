@@ -203,6 +203,37 @@ def topo_cmd(
     run_topo(route, out, preset)
 
 
+@app.command("eval")
+def eval_cmd(
+    suite: Annotated[Path, typer.Argument(help="suite JSON (see suites/)")],
+    out: Annotated[Path, typer.Option("--out", help="folder for report.md, results.json, plots/")],
+    workers: Annotated[int, typer.Option(min=1, help="processes rendering drives")] = 1,
+    cache: Annotated[
+        Path | None, typer.Option(help="where drives, maps and S-BEVs are kept (default $SBEV_CACHE or ~/.cache/sbev)")
+    ] = None,
+) -> None:
+    """Run an evaluation suite: drives, map, tests, retrieval options, ablations, baselines, report."""
+    from sbev.cli.evaluate import run_eval
+
+    run_eval(suite, out, workers, cache)
+
+
+@app.command("localize")
+def localize_cmd(
+    bundle: Annotated[Path, typer.Argument(help="map bundle")],
+    drive: Annotated[Path, typer.Argument(help="vKITTI2 variation or KITTI sequence folder")],
+    out: Annotated[Path, typer.Option("--out", help="trajectory file (TUM format, .tum or .txt)")],
+    use_filter: Annotated[bool, typer.Option("--filter/--no-filter", help="filtered or raw S-BEV poses")] = True,
+    gated: Annotated[bool, typer.Option("--gated/--no-gated", help="search only nodes the filter allows")] = True,
+    vote_k: Annotated[int, typer.Option(min=1, help="k-NN vote over this many index rows (1: nearest)")] = 5,
+    gnss: Annotated[bool, typer.Option("--gnss/--no-gnss", help="fuse the drive's GNSS fixes")] = True,
+) -> None:
+    """Localize every frame of a drive against a map and write the trajectory (TUM, for evo)."""
+    from sbev.cli.evaluate import run_localize
+
+    run_localize(bundle, drive, out, use_filter, gated, vote_k, gnss)
+
+
 @app.command("demo")
 def demo_cmd(out: Annotated[Path, typer.Option("--out")] = Path("demo_out")) -> None:
     """The offline pipeline on embedded data: topological map, stereo depth, an S-BEV."""

@@ -76,15 +76,11 @@ def _confusion(pred: np.ndarray, truth: np.ndarray, n: int) -> np.ndarray:
 
 def run_segeval(path: Path, drives: list[Path], every: int, json_path: Path | None) -> None:
     from sbev.datasets import open_drive
-    from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
 
     bundle = load_bundle(path)
-    m = bundle.manifest
-    if m.segmenter is None or m.segmenter_config is None:
+    seg = bundle.segmenter()
+    if seg is None:
         raise ConfigError(f"{path}: this bundle has no segmenter")
-    seg = OnnxSegmenter(
-        OnnxSegmenterConfig.model_validate({**m.segmenter_config, "model_path": bundle.path(m.segmenter.file)})
-    )
     n = SBEV_CLASSES.num_classes
     table = {}
     for d_path in drives:

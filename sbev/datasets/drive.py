@@ -90,9 +90,12 @@ class Drive(ABC):
         """Ground-truth S-BEV class ids of the left image, where the dataset has labels."""
         return None
 
-    def odometry_poses(self) -> np.ndarray:
-        """Poses for motion compensation: ground truth if known, else INS dead reckoning."""
-        if self.poses_map is not None:
+    def odometry_poses(self, source: str = "auto") -> np.ndarray:
+        """Poses for motion compensation: ``auto`` takes ground truth where known, else INS dead
+        reckoning; ``ins`` always dead-reckons (what a deployed vehicle has)."""
+        if source not in ("auto", "ins"):
+            raise DatasetError(f"unknown odometry source {source!r} (auto or ins)", self.root)
+        if self.poses_map is not None and source == "auto":
             return self.poses_map
         if self.ins is not None and len(self.ins.frame) == len(self):
             return integrate_odometry(self.ins.timestamp_s, self.ins.speed_mps, self.ins.yaw_rate_radps)

@@ -22,7 +22,7 @@ def preview(config: SimConfig, out: Path, frame: int = 0, weathers: list[str] | 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sbev.plots import _save
+    from sbev.plots import save_figure
 
     scene = Scene.build(config.model_copy(update={"weather": "clone"}))
     if not 0 <= frame < len(scene.plan.timestamps_s):
@@ -60,5 +60,5 @@ def preview(config: SimConfig, out: Path, frame: int = 0, weathers: list[str] | 
     c = config
     where = "sidewalk" if scene.sim_rig.on_sidewalk else f"lane {0 if c.lane is None else c.lane}"
     fig.suptitle(f"{c.route} seed {c.seed}, {c.vehicle} {where}, {c.rig} {c.resolution}, frame {frame}")
-    _save(fig, out)
+    save_figure(fig, out)
     return out

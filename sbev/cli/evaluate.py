@@ -1,0 +1,66 @@
+"""``sbev eval`` and ``sbev localize``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sbev.errors import ConfigError
+
+
+def run_eval(suite_path: Path, out: Path, workers: int, cache: Path | None) -> None:
+    from sbev.evaluation.report import table
+    from sbev.evaluation.runner import main
+    from sbev.evaluation.suite import load_suite
+
+    suite = load_suite(suite_path)
+    results = main(suite, out, workers=workers, cache=cache)
+    print(table(results["tests"]))
+
+
+def run_localize(
+    bundle_path: Path, drive_path: Path, out: Path, use_filter: bool, gated: bool, vote_k: int, gnss: bool
+) -> None:
+    from tqdm import tqdm
+
+    from sbev.bundle import load_bundle
+    from sbev.datasets import open_drive
+    from sbev.evaluation.metrics import end_to_end
+    from sbev.evaluation.replay import replay
+    from sbev.io import atomic_write_text
+    from sbev.localizer import Localizer
+    from sbev.pipeline import drive_sbevs
+    from sbev.routes import tum_text
+    from sbev.stereo import StereoConfig
+    from sbev.tracking import TrackConfig
+
+    if out.suffix.lower() not in (".tum", ".txt"):
+        raise ConfigError(f"--out {out}: write the trajectory to a .tum or .txt file")
+    bundle = load_bundle(bundle_path)
+    m = bundle.manifest
+    drive = open_drive(drive_path)
+    segmenter = bundle.segmenter()
+    if segmenter is None:
+        segmenter = getattr(drive, "label_segmenter", lambda: None)()
+        if segmenter is None:
+            raise ConfigError(f"{bundle_path}: the map has no segmenter and the drive has no label images")
+    odometry = "ins" if drive.ins is not None and len(drive.ins.frame) == len(drive) else "auto"
+    size = m.bev_spec.size_px
+    rasters = np.zeros((len(drive), size, size), np.uint8)
+    frames = drive_sbevs(drive, m.bev_spec, segmenter, "stereo", StereoConfig.model_validate(m.stereo), None, odometry)
+    for i, r in tqdm(frames, total=len(drive), desc="S-BEV", unit="frame"):
+        rasters[i] = r
+    loc = Localizer(bundle, k=max(5, vote_k))
+    run = replay(loc, drive, TrackConfig(vote_k=vote_k, gated=gated and use_filter, use_gnss=gnss), rasters=rasters)
+    poses = run.pose_fused if use_filter else run.pose_raw
+    keep = np.isfinite(poses).all(axis=1)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, tum_text(run.timestamps_s[keep], poses[keep]))
+    line = (
+        f"wrote {out}: {int(keep.sum())} poses ({'filtered' if use_filter else 'raw'}), {np.mean(run.ms):.1f} ms/frame"
+    )
+    if drive.poses_map is not None:
+        e = end_to_end("err", drive.poses_map[keep], poses[keep])
+        line += f"; against ground truth: lateral {e['err_mae_lat_m']:.2f} m, longitudinal {e['err_mae_long_m']:.2f} m"
+    print(line)

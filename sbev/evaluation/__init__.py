@@ -1,0 +1,1 @@
+"""Evaluation: suites, replays, metrics, baselines, reports (``sbev eval``)."""

@@ -1,0 +1,102 @@
+"""What ``sbev eval`` makes once and reuses: simulated drives, map bundles, and the S-BEVs of a
+drive through a bundle's camera pipeline. Each is stored under a key hashed from every argument
+that determines it, written to a temporary path first and renamed, so a killed run leaves no
+half-written entry and a changed argument never reuses a stale one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sbev.bundle import Bundle
+from sbev.datasets import open_drive
+from sbev.errors import ConfigError
+from sbev.io import atomic_write_json
+from sbev.pipeline import drive_sbevs
+from sbev.sim.scene import SimConfig
+from sbev.stereo import StereoConfig
+
+CACHE_VERSION = 1  # bump when what a key produces changes
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("SBEV_CACHE", Path.home() / ".cache" / "sbev"))
+
+
+def key_of(*parts: object) -> str:
+    text = json.dumps([CACHE_VERSION, *parts], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def drive_key(path: Path) -> str:
+    """A drive's identity: its sim.json when simulated, else its path and file stamps."""
+    path = Path(path)
+    sim = path / "sim.json"
+    if sim.is_file():
+        return key_of("sim", json.loads(sim.read_text())["config"])
+    stamps = [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(path.iterdir()) if p.is_file()]
+    return key_of("drive", str(path.resolve()), stamps)
+
+
+def simulated_drive(cache: Path, config: SimConfig, workers: int, progress: bool) -> Path:
+    """The drive for ``config``, rendered only if not cached."""
+    from sbev.sim.run import simulate
+
+    out = cache / "drives" / key_of("sim", config.model_dump())
+    if (out / "sim.json").is_file():
+        return out
+    if out.exists():  # an interrupted render of an older layout: start over
+        shutil.rmtree(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return simulate(config, out, workers=workers, progress=progress)
+
+
+def bundle_sbevs(
+    cache: Path,
+    drive_path: Path,
+    bundle: Bundle,
+    oracle: tuple[str, ...] = (),
+    odometry: str = "ins",
+    progress: bool = True,
+    threads: int = 1,
+) -> tuple[np.ndarray, float]:
+    """Every frame's S-BEV in ``bundle``'s spec, through its camera pipeline (SGBM+WLS and its
+    segmenter) unless ``oracle`` names labels/depth. Returns the rasters and the measured
+    camera-pipeline milliseconds per frame."""
+    m = bundle.manifest
+    seg_sha = m.files.get(m.segmenter.file) if m.segmenter else None
+    if seg_sha is None and "labels" not in oracle:
+        raise ConfigError(f"{bundle.source}: the map has no segmenter; run with the labels oracle")
+    key = key_of(
+        "sbev", drive_key(drive_path), seg_sha if "labels" not in oracle else "labels",
+        m.bev_spec.model_dump(), m.stereo, sorted(oracle), odometry,
+    )  # fmt: skip
+    out = cache / "sbev" / f"{key}.npy"
+    meta = out.with_suffix(".json")
+    if out.is_file() and meta.is_file():
+        return np.load(out, allow_pickle=False), json.loads(meta.read_text())["ms_per_frame"]
+    drive = open_drive(drive_path)
+    segmenter = drive.label_segmenter() if "labels" in oracle else bundle.segmenter(threads)
+    stereo = StereoConfig.model_validate(m.stereo)
+    size = m.bev_spec.size_px
+    rasters = np.zeros((len(drive), size, size), np.uint8)
+    t0 = time.perf_counter()
+    from tqdm import tqdm
+
+    frames = drive_sbevs(drive, m.bev_spec, segmenter, "gt" if "depth" in oracle else "stereo", stereo, None, odometry)
+    for i, raster in tqdm(frames, total=len(drive), desc=f"S-BEV {Path(drive_path).name}", disable=not progress):
+        rasters[i] = raster
+    ms = (time.perf_counter() - t0) * 1e3 / max(len(drive), 1)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(f".tmp{os.getpid()}.npy")
+    np.save(tmp, rasters, allow_pickle=False)
+    os.replace(tmp, out)
+    atomic_write_json(meta, {"drive": str(drive_path), "ms_per_frame": ms, "oracle": sorted(oracle)})
+    return rasters, ms

@@ -1,0 +1,58 @@
+"""The evaluation's figures: error distributions (paper Fig. 5) and the route coloured by error
+(paper Fig. 7)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sbev.evaluation.metrics import errors_vehicle
+from sbev.plots import plt, save_figure
+
+
+def plot_errors(path: Path, run, title: str) -> None:
+    s = run.scored
+    raw = errors_vehicle(run.truth_map[s], run.replay.pose_raw[s])
+    fused = errors_vehicle(run.truth_map[s], run.replay.pose_fused[s])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, col, what in ((axes[0], 0, "longitudinal"), (axes[1], 1, "lateral")):
+        both = np.concatenate([raw[:, col], fused[:, col]])
+        both = both[np.isfinite(both)]
+        lim = float(np.percentile(np.abs(both), 98)) if len(both) else 1.0
+        bins = np.linspace(-max(lim, 0.1), max(lim, 0.1), 61)
+        for e, label, colour in ((raw[:, col], "raw S-BEV", "tab:orange"), (fused[:, col], "filtered", "tab:blue")):
+            e = e[np.isfinite(e)]
+            if len(e):
+                ax.hist(np.clip(e, bins[0], bins[-1]), bins=bins, alpha=0.6, color=colour,
+                        label=f"{label} (MAE {np.abs(e).mean():.2f} m)")  # fmt: skip
+        ax.set_xlabel(f"{what} error [m]")
+        ax.set_ylabel("frames")
+        ax.legend()
+    fig.suptitle(title)
+    save_figure(fig, path)
+
+
+def plot_route(path: Path, run, nodes_map: np.ndarray, title: str) -> None:
+    s = run.scored
+    truth = run.truth_map
+    raw, fused = run.replay.pose_raw[s], run.replay.pose_fused[s]
+    err_raw = np.linalg.norm(raw[:, :2] - truth[s, :2], axis=1)
+    err_fused = np.linalg.norm(fused[:, :2] - truth[s, :2], axis=1)
+    vmax = float(np.nanpercentile(np.concatenate([err_raw, err_fused]), 95)) if np.isfinite(err_fused).any() else 1.0
+    fig, axes = plt.subplots(1, 2, figsize=(14, 7), sharex=True, sharey=True)
+    for ax, est, err, label in ((axes[0], raw, err_raw, "raw S-BEV"), (axes[1], fused, err_fused, "filtered")):
+        ax.plot(truth[:, 0], truth[:, 1], color="0.6", lw=1, label="ground truth")
+        ax.scatter(nodes_map[:, 0], nodes_map[:, 1], marker="^", s=18, color="k", label="map nodes")
+        ok = np.isfinite(err)
+        sc = ax.scatter(
+            est[ok, 0], est[ok, 1], c=err[ok], s=4, cmap="viridis", vmin=0, vmax=max(vmax, 0.1), label=label
+        )
+        ax.set_aspect("equal")
+        ax.set_title(f"{label}: mean position error {np.nanmean(err):.2f} m")
+        ax.set_xlabel("x [m]")
+        ax.legend(loc="best", fontsize=8)
+    axes[0].set_ylabel("y [m]")
+    fig.colorbar(sc, ax=axes, shrink=0.7, label="position error [m]")
+    fig.suptitle(title)
+    save_figure(fig, path)

@@ -1,0 +1,144 @@
+"""``results.json``, ``report.md`` and the plots of an evaluation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sbev.bundle import Bundle
+from sbev.evaluation.suite import Suite
+from sbev.io import atomic_write_json, atomic_write_text
+
+# the issue's targets (the paper's figures where it has them)
+TARGETS = {
+    "node_accuracy": 0.99,
+    "node_accuracy_other_lane": 0.95,
+    "mae_x_m": 0.27,
+    "mae_y_m": 0.04,
+    "mae_theta_deg": 0.2,
+    "fused_mae_lat_m": 0.5,
+    "fused_mae_long_m": 0.5,
+}
+HARD_WEATHERS = ("fog", "rain", "night")
+COLUMNS = [
+    ("frames", "frames", "{:d}"),
+    ("node_accuracy", "node acc", "{:.1%}"),
+    ("mae_x_m", "x m", "{:.2f}"),
+    ("mae_y_m", "y m", "{:.2f}"),
+    ("mae_theta_deg", "θ deg", "{:.2f}"),
+    ("raw_mae_lat_m", "raw lat m", "{:.2f}"),
+    ("raw_mae_long_m", "raw long m", "{:.2f}"),
+    ("fused_mae_lat_m", "fused lat m", "{:.2f}"),
+    ("fused_mae_long_m", "fused long m", "{:.2f}"),
+    ("gnss_mae_lat_m", "GNSS lat m", "{:.2f}"),
+    ("gnss_mae_long_m", "GNSS long m", "{:.2f}"),
+    ("ms_per_frame", "ms/frame", "{:.1f}"),
+]
+
+
+def _cell(value, fmt: str) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "–"
+    return fmt.format(value)
+
+
+def table(rows: dict[str, dict], first: str = "test") -> str:
+    cols = [c for c in COLUMNS if any(c[0] in r for r in rows.values())]
+    lines = ["| " + " | ".join([first] + [c[1] for c in cols]) + " |", "|" + "---|" * (len(cols) + 1)]
+    for name, r in rows.items():
+        lines.append("| " + " | ".join([name] + [_cell(r.get(c[0]), c[2]) for c in cols]) + " |")
+    return "\n".join(lines)
+
+
+def shortfalls(suite: Suite, results: dict) -> list[str]:
+    """Each target missed, and by how much."""
+    map_lanes = {d.lane or 0 for d in suite.map}
+    notes = []
+    for name, r in results["tests"].items():
+        other_lane = suite.rig == "car" and (r.get("lane") or 0) not in map_lanes
+        key = "node_accuracy_other_lane" if other_lane else "node_accuracy"
+        acc = r.get("node_accuracy")
+        if acc is not None and acc < TARGETS[key]:
+            notes.append(
+                f"{name}: node accuracy {acc:.1%}, target {TARGETS[key]:.0%} (short by {TARGETS[key] - acc:.1%})"
+            )
+        for k in ("mae_x_m", "mae_y_m", "mae_theta_deg", "fused_mae_lat_m", "fused_mae_long_m"):
+            v = r.get(k)
+            if v is not None and v > TARGETS[k]:
+                notes.append(f"{name}: {k} {v:.3g}, target ≤ {TARGETS[k]:g} ({v / TARGETS[k]:.1f}x)")
+        if r.get("weather") in HARD_WEATHERS:
+            for b, per_test in results["baselines"].items():
+                other = per_test.get(name, {})
+                for k in ("fused_mae_lat_m", "fused_mae_long_m"):
+                    if other.get(k) is not None and r.get(k) is not None and other[k] < r[k]:
+                        notes.append(f"{name}: baseline {b} has lower {k} ({other[k]:.2f} vs ours {r[k]:.2f})")
+                if other.get("node_accuracy") is not None and acc is not None and other["node_accuracy"] > acc:
+                    notes.append(
+                        f"{name}: baseline {b} has higher node accuracy "
+                        f"({other['node_accuracy']:.1%} vs ours {acc:.1%})"
+                    )
+    return notes
+
+
+def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) -> None:
+    from sbev.evaluation.plots import plot_errors, plot_route
+
+    plots = out / "plots"
+    plots.mkdir(parents=True, exist_ok=True)
+    figures = {}
+    for name, run in runs.items():
+        safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
+        figures[name] = (plots / f"{safe}_errors.png", plots / f"{safe}_route.png")
+        plot_errors(figures[name][0], run, f"{suite.name} / {name}: error distribution (paper Fig. 5)")
+        plot_route(figures[name][1], run, bundle.nodes_map, f"{suite.name} / {name}: route (paper Fig. 7)")
+    results["plots"] = {k: [str(p.relative_to(out)) for p in v] for k, v in figures.items()}
+    atomic_write_json(out / "results.json", results)
+
+    cfg = results["config"]
+    md = [
+        f"# sbev eval: {suite.name}",
+        "",
+        f"World `{suite.world.route}` seed {suite.world.seed}, rig {suite.rig} ({suite.resolution}), preset "
+        f"`{suite.preset}`; map of {cfg['map_nodes']} nodes from {cfg['map_frames']} frames. Every frame went "
+        "through SGBM+WLS depth and the map's segmenter (oracle rows say otherwise). Retrieval "
+        f"`vote_k={suite.track.vote_k}`, `gated={suite.track.gated}`. Time: {cfg['timings_s']['total_s']:.0f} s.",
+        "",
+        "node acc: share of frames matched to their true nearest node; x, y, θ: the fine localizer relative "
+        "to the true node given the true node (Table II); raw/fused: end-to-end before/after the filter, "
+        "in the vehicle frame; ms/frame: server time of one S-BEV step (encoder, search, regressor, filter).",
+        "",
+        "## Tests",
+        "",
+        table(results["tests"]),
+    ]
+    if results["retrieval"]:
+        md += ["", "## Retrieval options (same S-BEVs, same filter)", ""]
+        for row, per_test in results["retrieval"].items():
+            md += [f"### {row}", "", table(per_test), ""]
+    if results["ablations"]:
+        md += ["", "## Ablations (paper Table III)", ""]
+        for row, per_test in results["ablations"].items():
+            md += [f"### {row}", "", table(per_test), ""]
+    if results["oracle"]:
+        md += ["", "## Oracle rows (ground truth where named)", ""]
+        for row, per_test in results["oracle"].items():
+            md += [f"### {row}", "", table(per_test), ""]
+    if results["baselines"]:
+        md += ["", "## Baselines (same frames; fused with the same filter)", ""]
+        for row, per_test in results["baselines"].items():
+            md += [f"### {row}", "", table(per_test), ""]
+    notes = shortfalls(suite, results)
+    md += ["", "## Against the targets", ""]
+    md += [f"- {n}" for n in notes] if notes else ["- every target met"]
+    md += ["", "## Plots", ""]
+    for name, (errors, route) in figures.items():
+        md += [f"- {name}: [{errors.name}](plots/{errors.name}), [{route.name}](plots/{route.name})"]
+    md += ["", "## Configuration", "", "```json", _json(cfg), "```", ""]
+    atomic_write_text(out / "report.md", "\n".join(md))
+
+
+def _json(obj) -> str:
+    import json
+
+    return json.dumps(obj, indent=2, default=str)

@@ -1,0 +1,102 @@
+"""One localization step of a moving vehicle: predict from odometry, fuse GNSS, match the S-BEV
+(optionally only among the nodes the filter allows), update the filter.
+
+The service's sessions and ``sbev localize`` / ``sbev eval`` all run this same step, so what is
+measured is what is served.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from sbev.filter import LocalizationFilter
+from sbev.localizer import Localizer, Measurement, nodes_in_prior
+
+
+class TrackConfig(BaseModel):
+    """How a session turns S-BEVs into poses; each switch is measured in its own row by ``sbev eval``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    vote_k: int = Field(5, ge=1, description="k-NN vote over this many index rows (1: plain nearest neighbour)")
+    gated: bool = Field(True, description="search only nodes inside the filter's uncertainty ellipse")
+    gate_max_sigma_m: float = Field(
+        15.0, gt=0.0, description="gate retrieval only while the filter's position sigma is below this"
+    )
+    gate_release_after: int = Field(
+        10, ge=1, description="after this many measurements in a row rejected, search the whole map again"
+    )
+    use_gnss: bool = True
+    use_sbev: bool = True
+
+
+@dataclass(frozen=True)
+class StepResult:
+    measurement: Measurement | None
+    accepted: bool  # the measurement passed the filter's gate
+    searched_nodes: int  # how many nodes the retrieval considered
+    pose_map: np.ndarray  # filtered (3,)
+    covariance: np.ndarray  # (3, 3)
+    timings_ms: dict[str, float]
+
+
+def allowed_nodes(localizer: Localizer, filt: LocalizationFilter, conf: TrackConfig) -> np.ndarray | None:
+    """Nodes the prior allows, or None to search the whole map (not gated, not confident, or lost)."""
+    if not conf.gated or not filt.initialised or filt.rejected_in_row >= conf.gate_release_after:
+        return None
+    P = filt.P
+    if np.sqrt(max(np.linalg.eigvalsh(P[:2, :2]))) > conf.gate_max_sigma_m:
+        return None
+    nodes = nodes_in_prior(localizer.nodes_map, filt.x, P, localizer.reach_m, localizer.reach_rad)
+    return nodes if len(nodes) else None
+
+
+def track_step(
+    localizer: Localizer,
+    filt: LocalizationFilter,
+    conf: TrackConfig,
+    t_s: float,
+    speed_mps: float,
+    yaw_rate_radps: float,
+    embedding: np.ndarray | None = None,
+    raster: np.ndarray | None = None,
+    gnss_xy_m: np.ndarray | None = None,
+    gnss_sigma_m: float | None = None,
+    measurement: Measurement | None = None,
+) -> StepResult:
+    """Advance ``filt`` in place by one frame. Give the S-BEV ``raster`` or its ``embedding``, or
+    a ``measurement`` made elsewhere (a baseline's) to fuse as it is.
+
+    Inputs are checked before the filter changes (the filter itself refuses NaN and time going back).
+    """
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    filt.check_time(t_s)
+    filt.predict(t_s, speed_mps, yaw_rate_radps)
+    if conf.use_gnss and gnss_xy_m is not None:
+        filt.update_gnss(t_s, gnss_xy_m, float(gnss_sigma_m if gnss_sigma_m is not None else 5.0))
+    timings["filter_predict"] = (time.perf_counter() - t0) * 1e3
+    meas, accepted, searched = None, False, 0
+    if measurement is not None:
+        meas = measurement
+        accepted = filt.update_pose(t_s, meas.pose_map, localizer.covariance_vehicle)
+    elif conf.use_sbev and (embedding is not None or raster is not None):
+        t = time.perf_counter()
+        if embedding is None:
+            localizer.check_raster(raster)
+            embedding = localizer.encode(raster[None])[0]
+        timings["encode"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        allowed = allowed_nodes(localizer, filt, conf)
+        searched = len(localizer.nodes_map) if allowed is None else len(allowed)
+        meas = localizer.measure(embedding[None], conf.vote_k, allowed)[0]
+        timings["match_regress"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        accepted = filt.update_pose(t_s, meas.pose_map, localizer.covariance_vehicle)
+        timings["filter_update"] = (time.perf_counter() - t) * 1e3
+    timings["total"] = (time.perf_counter() - t0) * 1e3
+    return StepResult(meas, accepted, searched, filt.x, filt.P, timings)

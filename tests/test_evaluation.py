@@ -1,0 +1,147 @@
+"""``sbev eval`` on the tiny suite end to end, ``sbev localize``, the suite format, retrieval helpers."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sbev.errors import ConfigError
+from sbev.evaluation.suite import load_suite
+from sbev.localizer import nodes_in_prior, vote_nodes
+from sbev.routes import read_tum
+from tests.test_cli import sbev
+
+SUITES = Path(__file__).resolve().parents[1] / "suites"
+
+
+@pytest.fixture(scope="module")
+def tiny_eval(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    cache, out = root / "cache", root / "out"
+    r = sbev("eval", str(SUITES / "tiny.json"), "--out", str(out), "--workers", "2", "--cache", str(cache))
+    assert r.returncode == 0, r.stderr
+    return cache, out, r
+
+
+def test_tiny_suite_end_to_end(tiny_eval):
+    cache, out, r = tiny_eval
+    results = json.loads((out / "results.json").read_text())
+    suite = load_suite(SUITES / "tiny.json")
+    assert set(results["tests"]) == {t.name for t in suite.tests}
+    keys = {
+        "frames", "node_accuracy", "mae_x_m", "mae_y_m", "mae_theta_deg", "raw_mae_lat_m", "raw_mae_long_m",
+        "fused_mae_lat_m", "fused_mae_long_m", "gnss_mae_lat_m", "gnss_mae_long_m", "ms_per_frame",
+    }  # fmt: skip
+    for name, row in results["tests"].items():
+        assert keys <= set(row), name
+        assert 0.0 <= row["node_accuracy"] <= 1.0 and row["ms_per_frame"] > 0
+    same = results["tests"]["same-run"]
+    # the 20 % held out of map drive 0, and only those
+    assert 0.1 < same["frames"] / results["config"]["map_frames"] < 0.3
+    assert same["node_accuracy"] > 0.85
+    assert same["fused_mae_lat_m"] < same["gnss_mae_lat_m"]  # the map helps beyond GNSS on frames it knows
+    assert set(results["ablations"]) == {"base", "avg"} and set(results["ablations"]["avg"]) == set(results["tests"])
+    assert set(results["baselines"]) == {"gnss", "sbev-pixels", "rgb-global", "orb"}
+    assert results["baselines"]["orb"]["fog"]["frames"] < results["tests"]["fog"]["frames"]  # every 5th
+    assert set(results["retrieval"]) == {"nn", "vote", "gated", "gated+vote"}
+    report = (out / "report.md").read_text()
+    assert "## Tests" in report and "## Against the targets" in report and "| same-run |" in report
+    for errors, route in results["plots"].values():
+        assert (out / errors).stat().st_size > 10_000 and (out / route).stat().st_size > 10_000
+    assert r.stdout.count("| fog |") == 1  # the summary table
+
+
+def _entries(cache: Path) -> list[str]:
+    return sorted(p.name for p in (cache / "drives").iterdir()) + sorted(p.name for p in (cache / "bundles").iterdir())
+
+
+def test_second_run_reuses_cache(tiny_eval, tmp_path):
+    cache, out, _ = tiny_eval
+    before = _entries(cache)
+    r = sbev("eval", str(SUITES / "tiny.json"), "--out", str(tmp_path / "again"), "--cache", str(cache))
+    assert r.returncode == 0, r.stderr
+    assert _entries(cache) == before
+    first = json.loads((out / "results.json").read_text())["tests"]
+    again = json.loads((tmp_path / "again" / "results.json").read_text())["tests"]
+    for name in first:
+        assert first[name]["node_accuracy"] == again[name]["node_accuracy"]
+
+
+def test_localize_writes_a_tum_trajectory(tiny_eval, tmp_path):
+    cache, out, _ = tiny_eval
+    results = json.loads((out / "results.json").read_text())
+    bundle = results["config"]["bundles"]["base"]
+    drive = results["config"]["drives"]["V3-lane1"]
+    traj = tmp_path / "traj.tum"
+    r = sbev("localize", bundle, drive, "--out", str(traj))
+    assert r.returncode == 0, r.stderr
+    poses, times = read_tum(traj)
+    frames = results["tests"]["V3-lane1"]["frames"]
+    assert len(poses) == frames and np.all(np.diff(times) > 0)
+    assert "against ground truth" in r.stdout
+    raw = tmp_path / "raw.tum"
+    assert sbev("localize", bundle, drive, "--out", str(raw), "--no-filter").returncode == 0
+    assert len(read_tum(raw)[0]) == frames
+    bad = sbev("localize", bundle, drive, "--out", str(tmp_path / "traj.json"), check=False)
+    assert bad.returncode == 1 and "tum" in bad.stderr and not (tmp_path / "traj.json").exists()
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda s: s.pop("tests"), "tests"),
+        (lambda s: s.update(colour="red"), "colour"),
+        (lambda s: s["tests"].append({"name": "x", "split_of": 3}), "split_of 3"),
+        (lambda s: s["tests"].append({"name": "y", "split_of": 0, "vehicle": "V9"}), "either split_of"),
+        (lambda s: s["tests"].append({"name": "fog", "vehicle": "V9"}), "unique"),
+        (lambda s: s.update(ablations=["base", "nope"]), "ablations"),
+    ],
+)
+def test_bad_suites_are_refused_with_the_key(tmp_path, edit, message):
+    suite = json.loads((SUITES / "tiny.json").read_text())
+    edit(suite)
+    path = tmp_path / "suite.json"
+    path.write_text(json.dumps(suite))
+    with pytest.raises(ConfigError, match=message):
+        load_suite(path)
+    r = sbev("eval", str(path), "--out", str(tmp_path / "out"), check=False)
+    assert r.returncode == 1 and str(path) in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_suite_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_suite(tmp_path / "missing.json")
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        load_suite(tmp_path / "broken.json")
+
+
+def test_shipped_suites_are_valid():
+    for path in SUITES.glob("*.json"):
+        load_suite(path)
+
+
+def test_vote_prefers_the_node_with_most_weight():
+    rows = np.array([[3, 5, 5, 5, 5], [3, 5, 5, 5, 3], [4, -1, -1, -1, -1]])
+    # weights 1, 1/2, 1/3, 1/4, 1/5: 5 outvotes the nearest row (1.28 > 1), but not 3 + 1/5 (1.08 < 1.2)
+    assert vote_nodes(rows).tolist() == [5, 3, 4]
+    assert vote_nodes(np.array([[7, 8]])).tolist() == [7]  # 1 vs 1/2
+
+
+def test_prior_region_keeps_reachable_nodes_only():
+    nodes = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0], [200.0, 0.0, 0.0], [10.0, 0.0, np.pi]])
+    cov = np.diag([4.0, 4.0, 0.01])
+    allowed = nodes_in_prior(nodes, np.array([5.0, 0.0, 0.0]), cov, reach_m=20.0, reach_rad=np.deg2rad(30))
+    assert allowed.tolist() == [0, 1]  # the far node and the one facing the other way are out
+    wide = nodes_in_prior(nodes, np.array([5.0, 0.0, 0.0]), np.diag([1e5, 1e5, 0.01]), 20.0, np.deg2rad(30))
+    assert 2 in wide.tolist()
+
+
+def test_cache_entries_are_whole(tiny_eval):
+    cache, _, _ = tiny_eval
+    assert not list(cache.rglob("*.tmp*"))
+    for d in (cache / "drives").iterdir():
+        assert (d / "sim.json").is_file()
+    assert all(p.with_suffix(".json").is_file() for p in (cache / "sbev").glob("*.npy"))
