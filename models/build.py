@@ -31,7 +31,7 @@ from sbev.errors import ConfigError, DatasetError, SbevError
 from sbev.geometry import angle_diff, se2_compose, se2_inverse, se2_relative
 from sbev.labels import SBEV_CLASSES
 from sbev.localizer import one_hot, rel_pose_from_output
-from sbev.pipeline import drive_sbevs
+from sbev.pipeline import drive_sbev_array
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig, read_segmenter_config
 from sbev.stereo import StereoConfig
 from sbev.topo import TopoConfig, build_topo_map
@@ -225,22 +225,12 @@ def _external_segmenter(config_path: Path, staging: Path, threads: int) -> tuple
     }
 
 
-def _sbevs(drives, frames: Frames, conf: MapBuildConfig, segmenter, progress: bool) -> np.ndarray:
+def _sbevs(drives, conf: MapBuildConfig, segmenter, progress: bool) -> np.ndarray:
     depth = "gt" if "depth" in conf.oracle else "stereo"
-    out = np.zeros((len(frames.drive), conf.bev.size_px, conf.bev.size_px), np.uint8)
-    k = 0
     stereo = StereoConfig(image_scale=conf.stereo_scale)
-    for d in drives:
-        for _, raster in _bar(
-            drive_sbevs(d, conf.bev, segmenter, depth, stereo),
-            f"S-BEV {d.root.name}",
-            progress,
-            total=len(d),
-            unit="frame",
-        ):
-            out[k] = raster
-            k += 1
-    return out
+    return np.concatenate(
+        [drive_sbev_array(d, conf.bev, segmenter, depth, stereo, progress=progress)[0] for d in drives]
+    )
 
 
 def _augment(
@@ -467,7 +457,7 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
             segmenter = OnnxSegmenter(seg_conf)
         timings["segmenter_s"] = time.perf_counter() - t
         t = time.perf_counter()
-        sbev = _sbevs(drives, frames, conf, segmenter, progress)
+        sbev = _sbevs(drives, conf, segmenter, progress)
         timings["sbev_s"] = time.perf_counter() - t
         t = time.perf_counter()
         average = _node_frame_averages(sbev, frames, nodes_map, conf)

@@ -84,3 +84,28 @@ def drive_sbevs(
         right = drive.right_rgb(i) if depth == "stereo" else None
         pts = pipeline.points(drive.left_rgb(i), right, seg_input, gt_depth)
         yield i, accumulator.push(pts, odometry_poses[i])
+
+
+def drive_sbev_array(
+    drive: Drive,
+    spec: BevSpec,
+    segmenter: Segmenter,
+    depth: DepthSource = "stereo",
+    stereo: StereoConfig | None = None,
+    odometry: str = "auto",
+    progress: bool = True,
+) -> tuple[np.ndarray, float]:
+    """Every frame's S-BEV as one (N, S, S) uint8 array, with a progress bar, and the measured
+    milliseconds per frame of the camera pipeline."""
+    import time
+
+    from tqdm import tqdm
+
+    rasters = np.zeros((len(drive), spec.size_px, spec.size_px), np.uint8)
+    t0 = time.perf_counter()
+    frames = drive_sbevs(drive, spec, segmenter, depth, stereo, None, odometry)
+    for i, raster in tqdm(
+        frames, total=len(drive), desc=f"S-BEV {drive.root.name}", unit="frame", disable=not progress
+    ):
+        rasters[i] = raster
+    return rasters, (time.perf_counter() - t0) * 1e3 / max(len(drive), 1)

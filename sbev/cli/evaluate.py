@@ -22,15 +22,13 @@ def run_eval(suite_path: Path, out: Path, workers: int, cache: Path | None) -> N
 def run_localize(
     bundle_path: Path, drive_path: Path, out: Path, use_filter: bool, gated: bool, vote_k: int, gnss: bool
 ) -> None:
-    from tqdm import tqdm
-
     from sbev.bundle import load_bundle
     from sbev.datasets import open_drive
     from sbev.evaluation.metrics import end_to_end
     from sbev.evaluation.replay import replay
     from sbev.io import atomic_write_text
     from sbev.localizer import Localizer
-    from sbev.pipeline import drive_sbevs
+    from sbev.pipeline import drive_sbev_array
     from sbev.routes import tum_text
     from sbev.stereo import StereoConfig
     from sbev.tracking import TrackConfig
@@ -46,11 +44,8 @@ def run_localize(
         if segmenter is None:
             raise ConfigError(f"{bundle_path}: the map has no segmenter and the drive has no label images")
     odometry = "ins" if drive.ins is not None and len(drive.ins.frame) == len(drive) else "auto"
-    size = m.bev_spec.size_px
-    rasters = np.zeros((len(drive), size, size), np.uint8)
-    frames = drive_sbevs(drive, m.bev_spec, segmenter, "stereo", StereoConfig.model_validate(m.stereo), None, odometry)
-    for i, r in tqdm(frames, total=len(drive), desc="S-BEV", unit="frame"):
-        rasters[i] = r
+    stereo = StereoConfig.model_validate(m.stereo)
+    rasters, _ = drive_sbev_array(drive, m.bev_spec, segmenter, "stereo", stereo, odometry)
     loc = Localizer(bundle, k=max(5, vote_k))
     run = replay(loc, drive, TrackConfig(vote_k=vote_k, gated=gated and use_filter, use_gnss=gnss), rasters=rasters)
     poses = run.pose_fused if use_filter else run.pose_raw

@@ -10,7 +10,6 @@ import hashlib
 import json
 import os
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ from sbev.bundle import Bundle
 from sbev.datasets import open_drive
 from sbev.errors import ConfigError
 from sbev.io import atomic_write_json
-from sbev.pipeline import drive_sbevs
+from sbev.pipeline import drive_sbev_array
 from sbev.sim.scene import SimConfig
 from sbev.stereo import StereoConfig
 
@@ -84,16 +83,9 @@ def bundle_sbevs(
         return np.load(out, allow_pickle=False), json.loads(meta.read_text())["ms_per_frame"]
     drive = open_drive(drive_path)
     segmenter = drive.label_segmenter() if "labels" in oracle else bundle.segmenter(threads)
+    depth = "gt" if "depth" in oracle else "stereo"
     stereo = StereoConfig.model_validate(m.stereo)
-    size = m.bev_spec.size_px
-    rasters = np.zeros((len(drive), size, size), np.uint8)
-    t0 = time.perf_counter()
-    from tqdm import tqdm
-
-    frames = drive_sbevs(drive, m.bev_spec, segmenter, "gt" if "depth" in oracle else "stereo", stereo, None, odometry)
-    for i, raster in tqdm(frames, total=len(drive), desc=f"S-BEV {Path(drive_path).name}", disable=not progress):
-        rasters[i] = raster
-    ms = (time.perf_counter() - t0) * 1e3 / max(len(drive), 1)
+    rasters, ms = drive_sbev_array(drive, m.bev_spec, segmenter, depth, stereo, odometry, progress)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(f".tmp{os.getpid()}.npy")
     np.save(tmp, rasters, allow_pickle=False)

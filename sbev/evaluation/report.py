@@ -21,6 +21,12 @@ TARGETS = {
     "fused_mae_long_m": 0.5,
 }
 HARD_WEATHERS = ("fog", "rain", "night")
+SECTIONS = (  # results.json key -> report heading, in report order
+    ("retrieval", "Retrieval options (same S-BEVs, same filter)"),
+    ("ablations", "Ablations (paper Table III)"),
+    ("oracle", "Oracle rows (ground truth where named)"),
+    ("baselines", "Baselines (same frames; fused with the same filter)"),
+)
 COLUMNS = [
     ("frames", "frames", "{:d}"),
     ("node_accuracy", "node acc", "{:.1%}"),
@@ -112,22 +118,11 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
         "",
         table(results["tests"]),
     ]
-    if results["retrieval"]:
-        md += ["", "## Retrieval options (same S-BEVs, same filter)", ""]
-        for row, per_test in results["retrieval"].items():
-            md += [f"### {row}", "", table(per_test), ""]
-    if results["ablations"]:
-        md += ["", "## Ablations (paper Table III)", ""]
-        for row, per_test in results["ablations"].items():
-            md += [f"### {row}", "", table(per_test), ""]
-    if results["oracle"]:
-        md += ["", "## Oracle rows (ground truth where named)", ""]
-        for row, per_test in results["oracle"].items():
-            md += [f"### {row}", "", table(per_test), ""]
-    if results["baselines"]:
-        md += ["", "## Baselines (same frames; fused with the same filter)", ""]
-        for row, per_test in results["baselines"].items():
-            md += [f"### {row}", "", table(per_test), ""]
+    for key, heading in SECTIONS:
+        if results[key]:
+            md += ["", f"## {heading}", ""]
+            for row, per_test in results[key].items():
+                md += [f"### {row}", "", table(per_test), ""]
     notes = shortfalls(suite, results)
     md += ["", "## Against the targets", ""]
     md += [f"- {n}" for n in notes] if notes else ["- every target met"]

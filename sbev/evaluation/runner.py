@@ -213,8 +213,6 @@ def run_baselines(
         r = replay(localizer, drive, TrackConfig(), measure_at=frames, external=(b.node, b.pose_map))
         out[name] = {
             **_metrics(truth, true_node, r, frames),
-            "raw_mae_lat_m": end_to_end("raw", truth[frames], b.pose_map[frames])["raw_mae_lat_m"],
-            "raw_mae_long_m": end_to_end("raw", truth[frames], b.pose_map[frames])["raw_mae_long_m"],
             "ms_per_frame": b.ms_per_frame,
         }
     return out
