@@ -1,1 +1,8 @@
-"""Python clients for the service (HTTP and gRPC), landing with the service issue."""
+"""Python clients of the S-BEV localization service: :class:`LocalizationClient` (HTTP) and
+:class:`StreamingClient` (gRPC), with typed results and one exception root, :class:`ClientError`."""
+
+from client.http import LocalizationClient
+from client.results import ClientError, Estimate, Measurement, SessionInfo
+from client.streaming import StreamingClient
+
+__all__ = ["ClientError", "Estimate", "LocalizationClient", "Measurement", "SessionInfo", "StreamingClient"]

@@ -12,6 +12,7 @@ relative motion between frames, then applies the same rule to all of them togeth
 
 from __future__ import annotations
 
+import struct
 from collections import deque
 from dataclasses import dataclass
 
@@ -150,6 +151,7 @@ class BevCells:
 
     xy_m: np.ndarray
     keys: np.ndarray  # (height level << 8) | class id
+    flat: np.ndarray  # (N,) raster cell index (row * size + col) of each centre
 
 
 class BevRasterizer:
@@ -202,7 +204,7 @@ class BevRasterizer:
         filled = np.nonzero(best >= 0)[0]
         rows, cols = np.divmod(filled, n)
         xy = np.stack([self._centre_x[rows], self._centre_y[cols]], axis=1)
-        return BevCells(xy_m=xy, keys=best[filled])
+        return BevCells(xy_m=xy, keys=best[filled], flat=filled)
 
     def to_raster(self, best: np.ndarray) -> np.ndarray:
         n = self.spec.size_px
@@ -256,3 +258,95 @@ class BevAccumulator:
         if self._keep_history:
             self._history.append((pose, self.rasterizer.cells(current)))
         return self.rasterizer.to_raster(best)
+
+    # The history as bytes, exactly (a service keeps it in a shared session store): per frame its
+    # pose (3 float64), then its filled cells as flat indices and keys (int64); the centres are
+    # rebuilt from the indices, so nothing is rounded.
+    _STATE_MAGIC = b"SBEVACC1"
+
+    def to_bytes(self) -> bytes:
+        parts = [self._STATE_MAGIC, struct.pack("<I", len(self._history))]
+        for pose, cells in self._history:
+            parts += [pose.astype("<f8").tobytes(), struct.pack("<I", len(cells.flat))]
+            parts += [cells.flat.astype("<i8").tobytes(), cells.keys.astype("<i8").tobytes()]
+        return b"".join(parts)
+
+    @classmethod
+    def from_bytes(cls, spec: BevSpec, data: bytes) -> BevAccumulator:
+        """An accumulator with the history ``to_bytes`` wrote under the same spec."""
+        acc = cls(spec)
+        magic = cls._STATE_MAGIC
+        try:
+            if not data.startswith(magic):
+                raise ValueError("not an accumulator state")
+            off = len(magic)
+            (frames,) = struct.unpack_from("<I", data, off)
+            off += 4
+            if frames > acc._history.maxlen:
+                raise ValueError(f"{frames} frames held, the spec keeps {acc._history.maxlen}")
+            for _ in range(frames):
+                pose = np.frombuffer(data, "<f8", 3, off).astype(np.float64)
+                (cells,) = struct.unpack_from("<I", data, off + 24)
+                off += 28
+                flat = np.frombuffer(data, "<i8", cells, off).astype(np.int64)
+                keys = np.frombuffer(data, "<i8", cells, off + 8 * cells).astype(np.int64)
+                off += 16 * cells
+                if cells and (flat.min() < 0 or flat.max() >= spec.size_px**2):
+                    raise ValueError("cell index outside the raster")
+                best = np.full(spec.size_px**2, -1, np.int64)
+                best[flat] = keys
+                acc._history.append((pose, acc.rasterizer.cells(best)))
+            if off != len(data):
+                raise ValueError("trailing bytes")
+        except (ValueError, struct.error) as exc:
+            raise BevError(f"corrupt S-BEV accumulator state ({exc})") from None
+        return acc
+
+
+class OnlineSbev:
+    """The S-BEV of a vehicle on the move, frame by frame: dead-reckons its own odometry from each
+    frame's INS velocities (those of frame k-1 carry it to frame k, as
+    :func:`sbev.datasets.drive.integrate_odometry` does offline) and accumulates the last frames.
+
+    The server keeps one per session (as bytes, in the session store); a client that sends
+    S-BEVs keeps one itself.
+    """
+
+    _MAGIC = b"SBEVONL1"
+
+    def __init__(self, spec: BevSpec):
+        self.spec = spec
+        self.accumulator = BevAccumulator(spec)
+        self.pose_odom = np.zeros(3)
+        self.velocity = (0.0, 0.0)  # speed m/s, yaw rate rad/s of the last frame
+        self.t_s: float | None = None
+
+    def advance(self, t_s: float, speed_mps: float, yaw_rate_radps: float) -> None:
+        """Move to frame time ``t_s`` (whether or not the frame has images)."""
+        from sbev.geometry import odometry_step
+
+        dt = 0.0 if self.t_s is None else t_s - self.t_s
+        self.pose_odom = odometry_step(self.pose_odom, dt, *self.velocity)
+        self.velocity = (float(speed_mps), float(yaw_rate_radps))
+        self.t_s = float(t_s)
+
+    def push(self, points: BevPoints) -> np.ndarray:
+        """This frame's points -> the accumulated S-BEV at the current odometry pose."""
+        return self.accumulator.push(points, self.pose_odom)
+
+    def to_bytes(self) -> bytes:
+        t = np.nan if self.t_s is None else self.t_s
+        head = np.array([t, *self.pose_odom, *self.velocity], "<f8").tobytes()
+        return self._MAGIC + head + self.accumulator.to_bytes()
+
+    @classmethod
+    def from_bytes(cls, spec: BevSpec, data: bytes) -> OnlineSbev:
+        if not data.startswith(cls._MAGIC) or len(data) < len(cls._MAGIC) + 48:
+            raise BevError("corrupt online S-BEV state")
+        head = np.frombuffer(data, "<f8", 6, len(cls._MAGIC)).astype(np.float64)
+        out = cls(spec)
+        out.t_s = None if np.isnan(head[0]) else float(head[0])
+        out.pose_odom = head[1:4].copy()
+        out.velocity = (float(head[4]), float(head[5]))
+        out.accumulator = BevAccumulator.from_bytes(spec, data[len(cls._MAGIC) + 48 :])
+        return out

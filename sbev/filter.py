@@ -17,7 +17,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from sbev.errors import SbevError
-from sbev.geometry import wrap_angle
+from sbev.geometry import covariance_map_from_vehicle, wrap_angle
 
 CHI2_99 = {2: 9.210, 3: 11.345}  # chi-square 99 % quantiles by degrees of freedom
 _MAGIC = b"SBEVKF1\0"
@@ -96,6 +96,13 @@ class LocalizationFilter:
         self._ekf.P = np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
         self.initialised = True
 
+    def initialise(self, pose_map: np.ndarray, sigma_xy_m: float, sigma_theta_rad: float) -> None:
+        """Start from a known pose (a client's initial pose, or a GNSS fix with heading unknown)."""
+        _finite("initial pose", pose_map, sigma_xy_m, sigma_theta_rad)
+        if np.asarray(pose_map).shape != (3,) or sigma_xy_m <= 0 or sigma_theta_rad <= 0:
+            raise FilterError("initial pose must be [x, y, theta] with positive sigmas")
+        self._init(np.asarray(pose_map, dtype=np.float64), float(sigma_xy_m), float(sigma_theta_rad))
+
     def predict(self, t_s: float, speed_mps: float, yaw_rate_radps: float) -> None:
         """Move the state to ``t_s`` with the velocities measured since the last step."""
         _finite("velocities", speed_mps, yaw_rate_radps)
@@ -142,9 +149,7 @@ class LocalizationFilter:
         cov_vehicle = np.asarray(cov_vehicle, dtype=np.float64)
         _finite("measurement", pose_map, cov_vehicle)
         self._advance(t_s)
-        c, s = np.cos(pose_map[2]), np.sin(pose_map[2])
-        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        R = rot @ cov_vehicle @ rot.T
+        R = covariance_map_from_vehicle(pose_map[2], cov_vehicle)
         if not self.initialised:
             self._init(pose_map, self.config.init_sigma_xy_m, self.config.init_sigma_theta_rad)
         accepted = self._gated_update(pose_map, np.eye(3), R)

@@ -118,3 +118,23 @@ def path_length_m(poses: Array) -> float:
     if len(poses) < 2:
         return 0.0
     return float(np.sum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)))
+
+
+def covariance_map_from_vehicle(theta_rad: float, cov_vehicle: Array) -> Array:
+    """A (longitudinal, lateral, heading) covariance of a pose with heading ``theta_rad``, turned
+    into the map frame's (x, y, heading)."""
+    c, s = np.cos(theta_rad), np.sin(theta_rad)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rot @ np.asarray(cov_vehicle, dtype=np.float64) @ rot.T
+
+
+def odometry_step(pose: np.ndarray, dt_s: float, speed_mps: float, yaw_rate_radps: float) -> np.ndarray:
+    """One dead-reckoning step of the unicycle model (midpoint heading); pose is [x, y, theta]."""
+    th = pose[2] + 0.5 * yaw_rate_radps * dt_s
+    return np.array(
+        [
+            pose[0] + speed_mps * dt_s * np.cos(th),
+            pose[1] + speed_mps * dt_s * np.sin(th),
+            wrap_angle(pose[2] + yaw_rate_radps * dt_s),
+        ]
+    )

@@ -34,10 +34,14 @@ def atomic_write_json(path: Path, obj: object) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
-def write_png(path: Path, image: np.ndarray, rgb: bool = False) -> None:
+def png_bytes(image: np.ndarray, rgb: bool = False) -> bytes:
     """PNG of a uint8/uint16 array; ``rgb`` images are converted to OpenCV's BGR first."""
     arr = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR) if rgb else image
     ok, buf = cv2.imencode(".png", arr)
     if not ok:
-        raise SbevError(f"cannot encode PNG for {path}")
-    atomic_write_bytes(path, buf.tobytes())
+        raise SbevError(f"cannot encode a PNG of a {image.shape} {image.dtype} array")
+    return buf.tobytes()
+
+
+def write_png(path: Path, image: np.ndarray, rgb: bool = False) -> None:
+    atomic_write_bytes(path, png_bytes(image, rgb))

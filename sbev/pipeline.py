@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from typing import Literal
 
@@ -32,25 +33,45 @@ class FramePipeline:
         right_rgb: np.ndarray | None,
         segmenter_input: np.ndarray | None = None,
         depth_m: np.ndarray | None = None,
+        timings_ms: dict[str, float] | None = None,
     ) -> BevPoints:
         """``depth_m`` given: used as is (oracle); else stereo from the pair.
 
         ``segmenter_input`` is the label image for a label-image segmenter; an RGB segmenter
-        reads the left image.
+        reads the left image. ``timings_ms`` receives the milliseconds of each stage.
         """
+        clock = _Clock(timings_ms)
         valid = None
         if depth_m is None:
             if right_rgb is None:
                 raise SbevError("stereo depth needs the right image")
             result = self.matcher.depth(left_rgb, right_rgb, self.rig)
             depth_m, valid = result.depth_m, result.valid
+            clock.lap("stereo")
         if self.segmenter.input_kind == "rgb":
             ids = self.segmenter.segment(left_rgb)
         else:
             if segmenter_input is None:
                 raise SbevError("the label-image segmenter needs a label image for this frame")
             ids = self.segmenter.segment(segmenter_input)
-        return project_to_vehicle(depth_m, ids, self.rig, self.spec, valid)
+        clock.lap("segment")
+        points = project_to_vehicle(depth_m, ids, self.rig, self.spec, valid)
+        clock.lap("project")
+        return points
+
+
+class _Clock:
+    """Laps of a stopwatch into a dict of milliseconds (or nowhere)."""
+
+    def __init__(self, into: dict[str, float] | None):
+        self.into = into
+        self.t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        if self.into is not None:
+            now = time.perf_counter()
+            self.into[name] = (now - self.t) * 1e3
+            self.t = now
 
 
 def drive_sbevs(
@@ -97,8 +118,6 @@ def drive_sbev_array(
 ) -> tuple[np.ndarray, float]:
     """Every frame's S-BEV as one (N, S, S) uint8 array, with a progress bar, and the measured
     milliseconds per frame of the camera pipeline."""
-    import time
-
     from tqdm import tqdm
 
     rasters = np.zeros((len(drive), spec.size_px, spec.size_px), np.uint8)

@@ -78,3 +78,78 @@ def write_street_drive(out: Path, frames: int = 6, step_m: float = 1.0, rig: Ste
 @pytest.fixture
 def street_drive(tmp_path: Path) -> Path:
     return write_street_drive(tmp_path / "Scene01" / "clone")
+
+
+@pytest.fixture(scope="session")
+def tiny_drive(tmp_path_factory) -> Path:
+    """150 m of the synthetic world on KITTI 00 (clone weather): the mapping drive of the tests."""
+    from sbev.sim.run import simulate
+    from sbev.sim.scene import SimConfig
+
+    root = tmp_path_factory.mktemp("map")
+    return simulate(
+        SimConfig(route="kitti00", seed=7, vehicle="V1", length_m=150.0),
+        root / "Scene00" / "clone",
+        workers=2,
+        progress=False,
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tiny_drive, tmp_path_factory) -> Path:
+    """A bundle of the ``tiny`` preset built on :func:`tiny_drive` (about a minute on two cores)."""
+    from models.build import main
+    from models.config import resolve
+
+    out = tmp_path_factory.mktemp("bundle") / "tiny.tar.gz"
+    main(resolve("tiny"), [tiny_drive], out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_sbevs(tiny_drive, tiny_bundle) -> np.ndarray:
+    """The first 40 frames of the mapping drive as S-BEVs in the bundle's spec, made the way a
+    client makes them (INS dead reckoning, the bundle's segmenter and stereo settings)."""
+    from client.local_sbev import LocalSbev
+    from sbev.datasets import open_drive
+
+    drive = open_drive(tiny_drive)
+    local = LocalSbev(tiny_bundle, drive.rig)
+    speed, yaw, _ = drive.sensor_rows()
+    return np.stack(
+        [
+            local.frame(float(drive.timestamps_s[i]), speed[i], yaw[i], drive.left_rgb(i), drive.right_rgb(i))
+            for i in range(40)
+        ]
+    )
+
+
+@pytest.fixture(scope="session")
+def redis_url(tmp_path_factory):
+    from tests.servers import redis_server
+
+    url, proc = redis_server(tmp_path_factory.mktemp("redis"))
+    yield url
+    if proc is not None:
+        proc.terminate()
+        proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def server(tiny_bundle, tmp_path_factory):
+    """One real server (memory sessions) with API keys and admin on; generous rate limits."""
+    from tests.servers import ADMIN_TOKEN, API_KEYS, start_server
+
+    srv = start_server(
+        tiny_bundle,
+        tmp_path_factory.mktemp("server"),
+        env={
+            "SBEV_API_KEYS": ",".join(API_KEYS),
+            "SBEV_ADMIN_TOKEN": ADMIN_TOKEN,
+            "SBEV_MAX_FPS": "1000",
+            "SBEV_MAX_BODY_BYTES": str(4 << 20),
+        },
+        args=("--admin",),
+    )
+    yield srv
+    assert srv.stop() == 0, srv.log.read_text()[-3000:]

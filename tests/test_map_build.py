@@ -23,21 +23,13 @@ from tests.test_cli import sbev
 
 
 @pytest.fixture(scope="module")
-def drive(tmp_path_factory):
-    root = tmp_path_factory.mktemp("map")
-    return simulate(
-        SimConfig(route="kitti00", seed=7, vehicle="V1", length_m=150.0),
-        root / "Scene00" / "clone",
-        workers=2,
-        progress=False,
-    )
+def drive(tiny_drive):
+    return tiny_drive
 
 
 @pytest.fixture(scope="module")
-def bundle_path(drive, tmp_path_factory):
-    out = tmp_path_factory.mktemp("bundle") / "tiny.tar.gz"
-    main(resolve("tiny"), [drive], out, progress=False)
-    return out
+def bundle_path(tiny_bundle):
+    return tiny_bundle
 
 
 def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):

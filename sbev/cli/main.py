@@ -13,6 +13,7 @@ import typer
 from pydantic import ValidationError
 
 from sbev.errors import SbevError
+from service.errors import ServiceError
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -106,6 +107,35 @@ def bench_bev_cmd(
     )
 
 
+@bench_app.command("service")
+def bench_service_cmd(
+    json_path: Annotated[Path, typer.Option("--json", help="where to write the figures")],
+    map_path: Annotated[Path, typer.Option("--map", help="bundle to serve")],
+    drive: Annotated[
+        Path | None, typer.Option(help="drive whose frames are sent (default: 40 simulated half-res car frames)")
+    ] = None,
+    sessions: Annotated[int, typer.Option(min=1, help="concurrent S-BEV sessions")] = 16,
+    frames: Annotated[int, typer.Option(min=2, help="S-BEV frames per session")] = 60,
+    stereo_frames: Annotated[int, typer.Option(min=2, help="stereo frames per session")] = 30,
+) -> None:
+    """A real server driven by concurrent sessions over HTTP and gRPC: frames/s, p50/p99 latency."""
+    from client.bench import bench_service
+    from sbev.io import atomic_write_json
+
+    result = bench_service(map_path, drive, sessions, frames, stereo_frames=stereo_frames)
+    atomic_write_json(json_path, result)
+    for r in result["scenarios"]:
+        pace = f"at {r['rate_hz_per_session']:.0f} Hz" if r["rate_hz_per_session"] else "saturated"
+        typer.echo(
+            f"{r['protocol']:5s} {r['kind']:6s} x{r['sessions']:<3d} "
+            f"{pace:10s} "
+            f"{r['frames_per_s'] or 0:7.1f} frames/s  "
+            f"p50 {r['latency_ms_p50'] or 0:7.1f} ms  p99 {r['latency_ms_p99'] or 0:7.1f} ms  "
+            f"server p50 {r['server_ms_p50'] or 0:6.1f} ms" + (f"  ERRORS {r['errors'][:1]}" if r["errors"] else "")
+        )
+    typer.echo(f"-> {json_path}")
+
+
 @app.command("bev")
 def bev_cmd(
     drive: Annotated[Path, typer.Argument(help="vKITTI2 variation or KITTI sequence folder")],
@@ -119,11 +149,14 @@ def bev_cmd(
     frames_accumulated: Annotated[int, typer.Option(help="current + previous frames")] = 5,
     pixel_stride: Annotated[int, typer.Option(help="project every n-th pixel")] = 1,
     image_scale: Annotated[float, typer.Option(help="stereo matching scale")] = 1.0,
+    map_path: Annotated[
+        Path | None, typer.Option("--map", help="render in this bundle's spec (overrides the options above)")
+    ] = None,
 ) -> None:
     """Write the S-BEV of every frame: class-id PNG plus a colour preview."""
     from sbev.cli.bev import run_bev
 
-    run_bev(drive, out, depth, segmenter, size, m_per_px, frames_accumulated, pixel_stride, image_scale)
+    run_bev(drive, out, depth, segmenter, size, m_per_px, frames_accumulated, pixel_stride, image_scale, map_path)
 
 
 @app.command("sim")
@@ -234,6 +267,38 @@ def localize_cmd(
     run_localize(bundle, drive, out, use_filter, gated, vote_k, gnss)
 
 
+@app.command("serve")
+def serve_cmd(
+    map_path: Annotated[Path | None, typer.Option("--map", help="bundle to import and activate at start")] = None,
+    host: Annotated[str | None, typer.Option(help="listen address [SBEV_HOST, 127.0.0.1]")] = None,
+    http_port: Annotated[int | None, typer.Option(help="HTTP port, 0 = any free [SBEV_HTTP_PORT, 8000]")] = None,
+    grpc_port: Annotated[int | None, typer.Option(help="gRPC port, 0 = any free [SBEV_GRPC_PORT, 50051]")] = None,
+    no_grpc: Annotated[bool, typer.Option("--no-grpc", help="serve HTTP only")] = False,
+    sessions: Annotated[str | None, typer.Option(help="memory or redis://HOST:PORT/DB [SBEV_SESSIONS]")] = None,
+    map_store: Annotated[Path | None, typer.Option(help="folder of map versions [SBEV_MAP_STORE, sbev_maps]")] = None,
+    admin: Annotated[
+        bool | None, typer.Option("--admin/--no-admin", help="admin endpoints; token from SBEV_ADMIN_TOKEN")
+    ] = None,
+    ready_file: Annotated[Path | None, typer.Option(help="write {http_port, grpc_port} JSON here once up")] = None,
+) -> None:
+    """Serve localization over HTTP and gRPC (every setting also from SBEV_* variables)."""
+    from sbev.cli.serve import run_serve
+
+    run_serve(
+        dict(
+            map=map_path,
+            host=host,
+            http_port=http_port,
+            grpc_port=grpc_port,
+            sessions=sessions,
+            map_store=map_store,
+            admin=admin,
+        ),
+        no_grpc,
+        ready_file,
+    )
+
+
 @app.command("demo")
 def demo_cmd(out: Annotated[Path, typer.Option("--out")] = Path("demo_out")) -> None:
     """The offline pipeline on embedded data: topological map, stereo depth, an S-BEV."""
@@ -246,7 +311,7 @@ def main() -> None:
     """Usage errors are typer's (exit 2); the library's errors become one line and exit 1."""
     try:
         app()
-    except SbevError as exc:
+    except (SbevError, ServiceError) as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(1)
     except ValidationError as exc:

@@ -11,7 +11,7 @@ import numpy as np
 from sbev.camera import StereoRig
 from sbev.datasets.sensors import GnssFixes, InsVelocities
 from sbev.errors import DatasetError
-from sbev.geometry import wrap_angle
+from sbev.geometry import odometry_step
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -37,16 +37,13 @@ def read_depth_cm_png(path: Path) -> np.ndarray:
 
 
 def integrate_odometry(timestamps_s: np.ndarray, speed_mps: np.ndarray, yaw_rate_radps: np.ndarray) -> np.ndarray:
-    """Dead-reckoned poses (N, 3) from INS velocities, starting at the origin (unicycle model)."""
+    """Dead-reckoned poses (N, 3) from INS velocities, starting at the origin; the velocities of
+    frame k-1 carry the vehicle to frame k."""
     n = len(timestamps_s)
     poses = np.zeros((n, 3))
     for k in range(1, n):
         dt = timestamps_s[k] - timestamps_s[k - 1]
-        v, w = speed_mps[k - 1], yaw_rate_radps[k - 1]
-        th = poses[k - 1, 2] + 0.5 * w * dt  # midpoint heading
-        poses[k, 0] = poses[k - 1, 0] + v * dt * np.cos(th)
-        poses[k, 1] = poses[k - 1, 1] + v * dt * np.sin(th)
-        poses[k, 2] = wrap_angle(poses[k - 1, 2] + w * dt)
+        poses[k] = odometry_step(poses[k - 1], dt, speed_mps[k - 1], yaw_rate_radps[k - 1])
     return poses
 
 
@@ -100,6 +97,28 @@ class Drive(ABC):
         if self.ins is not None and len(self.ins.frame) == len(self):
             return integrate_odometry(self.ins.timestamp_s, self.ins.speed_mps, self.ins.yaw_rate_radps)
         raise DatasetError("drive has neither poses nor a full ins.txt for motion compensation", self.root)
+
+    def sensor_rows(self) -> tuple[np.ndarray, np.ndarray, dict[int, tuple[np.ndarray, float]]]:
+        """Per frame speed and yaw rate (from ins.txt, or differenced poses when it is missing) and
+        GNSS fixes by frame."""
+        n = len(self)
+        if self.ins is not None:
+            speed = np.zeros(n)
+            yaw = np.zeros(n)
+            speed[self.ins.frame] = self.ins.speed_mps
+            yaw[self.ins.frame] = self.ins.yaw_rate_radps
+        elif self.poses_map is not None:
+            dt = np.maximum(np.diff(self.timestamps_s), 1e-6)
+            step = np.diff(self.poses_map, axis=0)
+            speed = np.append(np.hypot(step[:, 0], step[:, 1]) / dt, 0.0)
+            yaw = np.append(np.arctan2(np.sin(step[:, 2]), np.cos(step[:, 2])) / dt, 0.0)
+        else:
+            raise DatasetError("the drive has neither ins.txt nor poses: the filter needs odometry", self.root)
+        fixes = {}
+        if self.gnss is not None:
+            for f, xy, s in zip(self.gnss.frame, self.gnss.xy_m, self.gnss.sigma_m, strict=True):
+                fixes[int(f)] = (np.asarray(xy, float), float(s))
+        return speed, yaw, fixes
 
     def _check_index(self, i: int) -> None:
         if not 0 <= i < len(self):

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from sbev.datasets.drive import Drive
-from sbev.errors import DatasetError
 from sbev.filter import FilterConfig, LocalizationFilter
 from sbev.localizer import Localizer, Measurement
 from sbev.tracking import TrackConfig, track_step
@@ -25,29 +24,6 @@ class Replay:
     accepted: np.ndarray  # (N,) bool
     searched_nodes: np.ndarray  # (N,) int
     ms: np.ndarray  # (N,) server time of the step (encode, match, regress, filter)
-
-
-def sensor_rows(drive: Drive) -> tuple[np.ndarray, np.ndarray, dict[int, tuple[np.ndarray, float]]]:
-    """Per frame speed and yaw rate (from ins.txt, or differenced poses when it is missing) and
-    GNSS fixes by frame."""
-    n = len(drive)
-    if drive.ins is not None:
-        speed = np.zeros(n)
-        yaw = np.zeros(n)
-        speed[drive.ins.frame] = drive.ins.speed_mps
-        yaw[drive.ins.frame] = drive.ins.yaw_rate_radps
-    elif drive.poses_map is not None:
-        dt = np.maximum(np.diff(drive.timestamps_s), 1e-6)
-        step = np.diff(drive.poses_map, axis=0)
-        speed = np.append(np.hypot(step[:, 0], step[:, 1]) / dt, 0.0)
-        yaw = np.append(np.arctan2(np.sin(step[:, 2]), np.cos(step[:, 2])) / dt, 0.0)
-    else:
-        raise DatasetError("the drive has neither ins.txt nor poses: the filter needs odometry", drive.root)
-    fixes = {}
-    if drive.gnss is not None:
-        for f, xy, s in zip(drive.gnss.frame, drive.gnss.xy_m, drive.gnss.sigma_m, strict=True):
-            fixes[int(f)] = (np.asarray(xy, float), float(s))
-    return speed, yaw, fixes
 
 
 def _external(external: tuple[np.ndarray, np.ndarray], i: int) -> Measurement | None:
@@ -71,7 +47,7 @@ def replay(
     ``rasters`` (encoded per frame, timed as the service would) or precomputed ``embeddings``, or
     taken from ``external`` (nodes (N,), poses (N, 3), NaN where none: a baseline's)."""
     n = len(drive)
-    speed, yaw, fixes = sensor_rows(drive)
+    speed, yaw, fixes = drive.sensor_rows()
     use = np.ones(n, bool) if measure_at is None else np.isin(np.arange(n), measure_at)
     filt = LocalizationFilter(filter_config)
     out = Replay(

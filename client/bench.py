@@ -1,0 +1,208 @@
+"""``sbev bench service``: start a real server, drive it with concurrent sessions over HTTP and gRPC,
+with S-BEV frames and with stereo frames, and report frames/s and latency percentiles.
+
+Frames are encoded before the clock starts (a client's encoding is not server time); each session
+sends its next frame when the answer to the last one has come (closed loop), the way a vehicle does.
+The load generator shares the machine with the server, as it does on the 2-core CI machine; HTTP
+frames go as pre-built multipart bodies over keep-alive connections so that the generator's own
+CPU time stays small.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from client.http import LocalizationClient
+from client.local_sbev import LocalSbev
+from client.results import Frame
+from client.streaming import StreamingClient
+from sbev.datasets import open_drive
+from sbev.io import png_bytes
+
+
+def _frames(drive, n: int, sbevs: np.ndarray | None) -> list[Frame]:
+    """``n`` frames at 10 Hz: the S-BEVs given, or the drive's stereo pairs, looped as needed."""
+    speed, yaw, _ = drive.sensor_rows()
+    loop = len(drive) if sbevs is None else len(sbevs)
+    out = []
+    for i in range(n):
+        j = i % loop
+        t = float(i) * 0.1
+        if sbevs is not None:
+            out.append(Frame(t, float(speed[j]), float(yaw[j]), sbev=png_bytes(sbevs[j])))
+        else:
+            left, right = png_bytes(drive.left_rgb(j), True), png_bytes(drive.right_rgb(j), True)
+            out.append(Frame(t, float(speed[j]), float(yaw[j]), left=left, right=right))
+    return out
+
+
+class _RawFramePoster:
+    """Frames over one keep-alive ``http.client`` connection, the multipart body built with no
+    per-request work beyond a join: the load generator shares the 2 cores with the server, so its
+    own cost is kept to the least (the typed client is tested elsewhere, not timed here)."""
+
+    _BOUNDARY = "sbevbenchboundary"
+
+    def __init__(self, http_url: str, session_id: str, frames: list[Frame]):
+        import http.client
+        from urllib.parse import urlparse
+
+        u = urlparse(http_url)
+        self.conn = http.client.HTTPConnection(u.hostname, u.port, timeout=60)
+        self.path = f"/v1/sessions/{session_id}/frames"
+        self.bodies = {id(f): self._body(f) for f in frames}  # built before the clock starts
+
+    def _body(self, frame: Frame) -> bytes:
+        b = self._BOUNDARY.encode()
+        parts = [
+            b"--" + b + b'\r\nContent-Disposition: form-data; name="meta"\r\n\r\n' + json.dumps(frame.meta()).encode()
+        ]
+        for name, data in frame.encoded().items():
+            head = f'Content-Disposition: form-data; name="{name}"; filename="{name}.png"\r\nContent-Type: image/png'
+            parts.append(b"--" + b + b"\r\n" + head.encode() + b"\r\n\r\n" + data)
+        return b"\r\n".join(parts) + b"\r\n--" + b + b"--\r\n"
+
+    def send(self, frame: Frame):
+        from client.results import Estimate
+
+        body = self.bodies[id(frame)]
+        self.conn.request("POST", self.path, body, {"Content-Type": f"multipart/form-data; boundary={self._BOUNDARY}"})
+        r = self.conn.getresponse()
+        data = r.read()
+        if r.status != 200:
+            raise RuntimeError(f"HTTP {r.status}: {data[:200]!r}")
+        return Estimate.from_json(json.loads(data))
+
+
+def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_hz: float | None) -> dict:
+    """``rate_hz`` None: each session sends as fast as answers come (saturation); else at that rate
+    (a camera's), the next frame on its slot or at once when late."""
+    latencies: list[list[float]] = [[] for _ in range(sessions)]
+    server_ms: list[list[float]] = [[] for _ in range(sessions)]
+    errors: list[str] = []
+    barrier = threading.Barrier(sessions + 1)
+
+    def run(k: int) -> None:
+        try:
+            if protocol == "http":
+                client = LocalizationClient(http_url)
+                sid = client.create_session(f"bench-{k}", calibration=rig).session_id
+                send = _RawFramePoster(http_url, sid, frames).send
+            else:
+                client = StreamingClient(grpc_target)
+                sid = client.create_session(f"bench-{k}", calibration=rig).session_id
+                stream = client.stream(sid)
+                send = stream.localize
+            send(frames[0])  # warm-up: thread-local pipelines, connections
+            barrier.wait()
+            start = time.perf_counter() + (k / sessions / rate_hz if rate_hz else 0.0)  # spread the slots
+            for j, f in enumerate(frames[1:]):
+                if rate_hz:
+                    time.sleep(max(0.0, start + j / rate_hz - time.perf_counter()))
+                t = time.perf_counter()
+                est = send(f)
+                latencies[k].append((time.perf_counter() - t) * 1e3)
+                server_ms[k].append(est.timings_ms.get("total", float("nan")))
+                bar.update(1)
+            if protocol == "grpc":
+                stream.close()
+            client.close()
+        except Exception as exc:  # reported in the result, never hidden
+            errors.append(f"{type(exc).__name__}: {exc}")
+            barrier.abort()
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(sessions)]
+    for th in threads:
+        th.start()
+    try:
+        barrier.wait()
+    except threading.BrokenBarrierError:
+        pass
+    t0 = time.perf_counter()
+    for th in threads:
+        th.join()
+    wall = time.perf_counter() - t0
+    lat = np.concatenate([np.array(x) for x in latencies]) if any(latencies) else np.zeros(0)
+    srv = np.concatenate([np.array(x) for x in server_ms]) if any(server_ms) else np.zeros(0)
+    return {
+        "protocol": protocol,
+        "sessions": sessions,
+        "rate_hz_per_session": rate_hz,
+        "frames": int(len(lat)),
+        "frames_per_s": float(len(lat) / wall) if wall > 0 else None,
+        "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
+        "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
+        "server_ms_p50": float(np.nanpercentile(srv, 50)) if len(srv) else None,
+        "errors": errors,
+    }
+
+
+def bench_service(
+    bundle: Path,
+    drive_path: Path | None,
+    sessions: int = 16,
+    sbev_frames: int = 60,
+    stereo_sessions: tuple[int, ...] = (1, 2),
+    stereo_frames: int = 30,
+    workers: int | None = None,
+    rate_hz: float = 10.0,
+) -> dict:
+    """S-BEV frames from ``sessions`` sessions at ``rate_hz`` each (the target case) and as fast as
+    they are answered (the ceiling); stereo frames at ``rate_hz`` from one and two sessions."""
+    workers = workers or max(1, os.cpu_count() or 1)
+    with tempfile.TemporaryDirectory(prefix="sbev-bench-") as tmp:
+        tmp = Path(tmp)
+        if drive_path is None:  # a half-resolution car drive of the synthetic world
+            from sbev.sim.run import simulate
+            from sbev.sim.scene import SimConfig
+
+            drive_path = simulate(
+                SimConfig(route="kitti00", seed=3, vehicle="V2", resolution="half", frames=40),
+                tmp / "drive" / "clone",
+                progress=False,
+            )
+        drive = open_drive(drive_path)
+        local = LocalSbev(bundle, drive.rig)
+        speed, yaw, _ = drive.sensor_rows()
+        n = min(len(drive), 40)
+        sbevs = np.stack(
+            [
+                local.frame(float(drive.timestamps_s[i]), speed[i], yaw[i], drive.left_rgb(i), drive.right_rgb(i))
+                for i in range(n)
+            ]
+        )
+        sbev_list = _frames(drive, sbev_frames + 1, sbevs)
+        stereo_list = _frames(drive, stereo_frames + 1, None)
+        from service.process import start_server
+
+        server = start_server(bundle, tmp, env={"SBEV_MAX_FPS": "100000", "SBEV_CPU_WORKERS": str(workers)})
+        http_url, grpc_target = server.http_url, server.grpc_target
+        results = []
+        try:
+            plan = [(p, "sbev", sessions, sbev_list, r) for r in (rate_hz, None) for p in ("http", "grpc")]
+            plan += [(p, "stereo", s, stereo_list, rate_hz) for p in ("http", "grpc") for s in stereo_sessions]
+            total = sum(s * (len(f) - 1) for _, _, s, f, _ in plan)
+            with tqdm(total=total, desc="bench service", unit="frame") as bar:
+                for protocol, kind, s, frames, rate in plan:
+                    rig = drive.rig if kind == "stereo" else None
+                    row = _scenario(http_url, grpc_target, protocol, s, frames, rig, bar, rate)
+                    row["kind"] = kind
+                    results.append(row)
+        finally:
+            server.stop()
+    return {
+        "machine": {"cpu_count": os.cpu_count(), "server_cpu_workers": workers},
+        "bundle": str(bundle),
+        "sbev_px": int(sbevs.shape[1]),
+        "stereo_image_px": [drive.rig.width_px, drive.rig.height_px],
+        "note": "client and server share the machine; latency is measured at the client, frames pre-encoded",
+        "scenarios": results,
+    }

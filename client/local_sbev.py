@@ -1,0 +1,32 @@
+"""S-BEVs computed on the client, in a map bundle's spec: send a small PNG instead of two images."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from client.results import ClientError
+from sbev.bev import OnlineSbev
+from sbev.bundle import load_bundle
+from sbev.camera import StereoRig
+from sbev.pipeline import FramePipeline
+from sbev.stereo import StereoConfig
+
+
+class LocalSbev:
+    """Stereo pair + INS velocities -> the accumulated S-BEV the server would have made."""
+
+    def __init__(self, bundle_path: Path, rig: StereoRig):
+        bundle = load_bundle(bundle_path)
+        segmenter = bundle.segmenter()
+        if segmenter is None:
+            raise ClientError("local", "no_segmenter", f"{bundle_path}: the map has no segmenter to run on the client")
+        m = bundle.manifest
+        self.spec = m.bev_spec
+        self.pipeline = FramePipeline(rig, self.spec, segmenter, StereoConfig.model_validate(m.stereo))
+        self.online = OnlineSbev(self.spec)
+
+    def frame(self, t_s: float, speed_mps: float, yaw_rate_radps: float, left, right) -> np.ndarray:
+        self.online.advance(t_s, speed_mps, yaw_rate_radps)
+        return self.online.push(self.pipeline.points(left, right))

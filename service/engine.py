@@ -1,0 +1,363 @@
+"""The engine both protocols share: sessions, frames -> poses, the stateless localize.
+
+Pure request logic on plain values; HTTP and gRPC only decode their wire formats into these calls
+and encode the answers. Everything here is synchronous and CPU-bound: the edges run it on the
+engine's bounded thread pool (:meth:`Engine.run`), never on the event loop.
+
+A frame is checked whole (images decoded, sizes and class ids checked, timestamp not going back)
+before the session changes; the change itself is a compare-and-set on the session store.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from sbev.bev import BevAccumulator, BevPoints, OnlineSbev
+from sbev.camera import StereoRig
+from sbev.filter import FilterError, LocalizationFilter
+from sbev.geometry import covariance_map_from_vehicle
+from sbev.pipeline import FramePipeline
+from sbev.tracking import TrackConfig, track_step
+from service import images
+from service.errors import Conflict, Invalid, NotFound, TooMany, Unauthorized, Unavailable
+from service.maps import MapRuntime, MapStore
+from service.metrics import Metrics
+from service.schemas import FrameMeta, FrameOut, MeasurementOut, Pose, SessionCreate, SessionOut
+from service.sessions import SessionState, SessionStore, key_hash, new_session_id
+from service.settings import Settings
+
+_CAS_ATTEMPTS = 16
+
+
+def configure_threads() -> None:
+    """One thread per call inside OpenCV, onnxruntime (set per session) and FAISS: the engine's
+    pool runs calls side by side, and nested thread pools would only fight over the cores."""
+    import cv2
+    import faiss
+
+    cv2.setNumThreads(1)
+    faiss.omp_set_num_threads(1)
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    """One frame's payload, decoded from either protocol."""
+
+    meta: FrameMeta | None  # None for the stateless localize
+    left: bytes | None = None
+    right: bytes | None = None
+    sbev: bytes | None = None
+
+
+def pose_of(x: np.ndarray) -> Pose:
+    return Pose(x=float(x[0]), y=float(x[1]), theta=float(x[2]))
+
+
+class Engine:
+    def __init__(self, settings: Settings, maps: MapStore, store: SessionStore, metrics: Metrics | None = None):
+        configure_threads()
+        self.settings = settings
+        self.maps = maps
+        self.store = store
+        self.metrics = metrics or Metrics()
+        self.track = TrackConfig()
+        self.executor = ThreadPoolExecutor(settings.cpu_workers, thread_name_prefix="sbev-cpu")
+        self._local = threading.local()
+        self._in_flight: asyncio.Semaphore | None = None
+        self.last_sbev: dict[str, np.ndarray] = {}  # this replica's latest S-BEV per session (live page)
+
+    # -- running ---------------------------------------------------------------------------
+    async def run(self, fn, *args):
+        """Run CPU work on the pool; at most ``max_in_flight`` at once, the rest wait their turn."""
+        if self._in_flight is None:
+            self._in_flight = asyncio.Semaphore(self.settings.max_in_flight)
+        async with self._in_flight:
+            return await asyncio.get_running_loop().run_in_executor(self.executor, fn, *args)
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
+        self.store.close()
+
+    def runtime(self) -> MapRuntime:
+        rt = self.maps.active
+        if rt is None:
+            raise Unavailable("no map is active; an operator must upload and activate one")
+        return rt
+
+    # -- auth ------------------------------------------------------------------------------
+    def check_api_key(self, api_key: str | None) -> None:
+        keys = self.settings.api_keys
+        if not keys:
+            return
+        if api_key is None or not any(hmac.compare_digest(api_key.encode(), k.encode()) for k in keys):
+            raise Unauthorized("missing or unknown API key")
+
+    def _session(self, session_id: str, api_key: str | None) -> tuple[SessionState, int]:
+        self.check_api_key(api_key)
+        got = self.store.get(session_id) if len(session_id) <= 64 else None
+        # another key's session answers exactly like a missing one: ids cannot be probed
+        if got is None or (self.settings.api_keys and got[0].key_hash != key_hash(api_key)):
+            raise NotFound("unknown session")
+        return got
+
+    # -- sessions --------------------------------------------------------------------------
+    def create_session(self, req: SessionCreate, api_key: str | None) -> SessionOut:
+        self.check_api_key(api_key)
+        rt = self.runtime()
+        if req.calibration is not None:
+            self._check_rig(req.calibration)
+        filt = LocalizationFilter()
+        if req.initial_pose is not None:
+            p = req.initial_pose
+            filt.initialise(np.array([p.pose.x, p.pose.y, p.pose.theta]), p.sigma_xy_m, p.sigma_theta_rad)
+        elif req.initial_gnss is not None:
+            g = req.initial_gnss
+            filt.initialise(np.array([g.x_m, g.y_m, 0.0]), max(g.sigma_m, filt.config.init_sigma_xy_m), np.pi)
+        state = SessionState(
+            session_id=new_session_id(),
+            vehicle_id=req.vehicle_id,
+            key_hash=key_hash(api_key) if self.settings.api_keys else None,
+            rig_json=req.calibration.model_dump_json() if req.calibration else None,
+            created_s=time.time(),
+            map_version=rt.version,
+            map_id=rt.map_id,
+            rate_tokens=self.settings.max_fps,
+            rate_t_s=time.monotonic(),
+            filter_bytes=filt.to_bytes(),
+            sbev_bytes=OnlineSbev(rt.spec).to_bytes(),
+        )
+        self.store.create(state)
+        self.metrics.sessions_created.inc()
+        return self._session_out(state)
+
+    def get_session(self, session_id: str, api_key: str | None) -> SessionOut:
+        return self._session_out(self._session(session_id, api_key)[0])
+
+    def close_session(self, session_id: str, api_key: str | None) -> None:
+        self._session(session_id, api_key)
+        self.store.delete(session_id)
+        self.last_sbev.pop(session_id, None)
+
+    def _session_out(self, s: SessionState) -> SessionOut:
+        filt = LocalizationFilter.from_bytes(s.filter_bytes)
+        return SessionOut(
+            session_id=s.session_id,
+            vehicle_id=s.vehicle_id,
+            map_version=s.map_version,
+            frames=s.frames,
+            gated=s.gated,
+            created_s=s.created_s,
+            last_timestamp_s=s.last_timestamp_s,
+            pose=pose_of(filt.x) if filt.initialised else None,
+            covariance=filt.P.tolist() if filt.initialised else None,
+        )
+
+    # -- frames ----------------------------------------------------------------------------
+    def _check_rig(self, rig: StereoRig) -> None:
+        s = self.settings
+        if max(rig.width_px, rig.height_px) > s.max_image_side_px or rig.width_px * rig.height_px > s.max_image_pixels:
+            raise Invalid(f"calibration: {rig.width_px}x{rig.height_px} px is over the server's image limit")
+
+    def _pipeline(self, rt: MapRuntime, rig: StereoRig) -> FramePipeline:
+        """This thread's pipeline for (map version, rig): OpenCV matchers are not shared by threads."""
+        cache = getattr(self._local, "pipelines", None)
+        if cache is None or len(cache) > 32:
+            cache = self._local.pipelines = {}
+        key = (rt.version, rig.model_dump_json())
+        if key not in cache:
+            cache[key] = FramePipeline(rig, rt.spec, rt.segmenter, rt.stereo)
+        return cache[key]
+
+    def _decode_sbev(self, rt: MapRuntime, data: bytes) -> np.ndarray:
+        s = self.settings
+        raster = images.decode(data, "sbev", s.max_image_side_px, s.max_image_pixels, color=False)
+        n = rt.spec.size_px
+        if raster.shape != (n, n):
+            raise Invalid(f"sbev: {raster.shape[1]}x{raster.shape[0]} px, map version {rt.version} wants {n}x{n}")
+        if int(raster.max()) >= rt.num_classes:
+            raise Invalid(f"sbev: class id {int(raster.max())} is unknown; the map has {rt.num_classes} classes")
+        return raster
+
+    def _stereo_points(self, rt: MapRuntime, rig: StereoRig, frame: FrameInput, timings: dict) -> BevPoints:
+        s = self.settings
+        if rt.segmenter is None:
+            raise Invalid(f"map version {rt.version} has no segmenter; send S-BEVs instead of stereo pairs")
+        t = time.perf_counter()
+        left = images.decode(frame.left, "left", s.max_image_side_px, s.max_image_pixels, color=True)
+        right = images.decode(frame.right, "right", s.max_image_side_px, s.max_image_pixels, color=True)
+        for name, img in (("left", left), ("right", right)):
+            if img.shape[:2] != (rig.height_px, rig.width_px):
+                raise Invalid(
+                    f"{name}: image is {img.shape[1]}x{img.shape[0]} px, the session's calibration "
+                    f"{rig.width_px}x{rig.height_px} px"
+                )
+        timings["decode"] = (time.perf_counter() - t) * 1e3
+        return self._pipeline(rt, rig).points(left, right, timings_ms=timings)
+
+    def _payload(self, rt: MapRuntime, rig: StereoRig | None, frame: FrameInput, timings: dict):
+        """(raster, points) of a frame: one of them, or neither for an odometry/GNSS-only frame."""
+        has_stereo = frame.left is not None or frame.right is not None
+        if frame.sbev is not None and has_stereo:
+            raise Invalid("send either an S-BEV or a stereo pair, not both")
+        if frame.sbev is not None:
+            t = time.perf_counter()
+            raster = self._decode_sbev(rt, frame.sbev)
+            timings["decode"] = (time.perf_counter() - t) * 1e3
+            return raster, None
+        if has_stereo:
+            if frame.left is None or frame.right is None:
+                raise Invalid("a stereo frame needs both left and right images")
+            if rig is None:
+                raise Invalid("this session has no stereo calibration; create it with one to send stereo pairs")
+            return None, self._stereo_points(rt, rig, frame, timings)
+        return None, None
+
+    def _take_token(self, s: SessionState) -> None:
+        now = time.monotonic()
+        cap = self.settings.max_fps
+        tokens = min(cap, s.rate_tokens + (now - s.rate_t_s) * cap)
+        if tokens < 1.0:
+            raise TooMany(f"session sends more than {cap:g} frames per second")
+        s.rate_tokens, s.rate_t_s = tokens - 1.0, now
+
+    def process_frame(self, session_id: str, api_key: str | None, frame: FrameInput, protocol: str) -> FrameOut:
+        t0 = time.perf_counter()
+        rt = self.runtime()  # this frame finishes on this map, whatever is activated meanwhile
+        state, version = self._session(session_id, api_key)
+        rig = StereoRig.model_validate_json(state.rig_json) if state.rig_json else None
+        timings: dict[str, float] = {}
+        raster, points = self._payload(rt, rig, frame, timings)
+        meta = frame.meta
+        if meta is None:
+            raise Invalid("meta: a frame needs its timestamp and velocities")
+        for _ in range(_CAS_ATTEMPTS):
+            state = self._migrate(state, rt)
+            self._take_token(state)
+            filt = LocalizationFilter.from_bytes(state.filter_bytes)
+            try:
+                filt.check_time(meta.timestamp_s)
+            except FilterError as exc:
+                raise Conflict(f"meta.timestamp_s: {exc}") from None
+            online = OnlineSbev.from_bytes(rt.spec, state.sbev_bytes)
+            online.advance(meta.timestamp_s, meta.speed_mps, meta.yaw_rate_radps)
+            sbev = raster
+            if points is not None:
+                t = time.perf_counter()
+                sbev = online.push(points)
+                timings["accumulate"] = (time.perf_counter() - t) * 1e3
+            state.sbev_bytes = online.to_bytes()
+            gnss = meta.gnss
+            step = track_step(
+                rt.localizer,
+                filt,
+                self.track,
+                meta.timestamp_s,
+                meta.speed_mps,
+                meta.yaw_rate_radps,
+                raster=sbev,
+                gnss_xy_m=None if gnss is None else np.array([gnss.x_m, gnss.y_m]),
+                gnss_sigma_m=None if gnss is None else gnss.sigma_m,
+            )
+            out = self._frame_out(rt, session_id, meta.timestamp_s, filt, step, timings)
+            state.frames += 1
+            state.gated += int(out.gated)
+            state.last_timestamp_s = meta.timestamp_s
+            state.filter_bytes = filt.to_bytes()
+            if filt.initialised and self.settings.trail_length:
+                state.trail = (state.trail + [[meta.timestamp_s, *filt.x.tolist()]])[-self.settings.trail_length :]
+            state.last = out.model_dump(exclude={"timings_ms"})
+            if self.store.put(state, version):
+                break
+            got = self.store.get(session_id)  # another frame of this session won: apply ours on top
+            if got is None:
+                raise NotFound("unknown session")
+            state, version = got
+        else:
+            raise Conflict("session is busy with other frames; try again")
+        if sbev is not None:
+            self.last_sbev[session_id] = sbev
+        out.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
+        self.metrics.frame(protocol, "stereo" if points is not None else "sbev", out)
+        return out
+
+    def _migrate(self, state: SessionState, rt: MapRuntime) -> SessionState:
+        """A session meets a newly activated map: another map's frame restarts the filter; another
+        S-BEV spec empties the accumulator."""
+        if state.map_version == rt.version:
+            return state
+        if state.map_id != rt.map_id:
+            fresh = LocalizationFilter()
+            fresh.t_s = LocalizationFilter.from_bytes(state.filter_bytes).t_s
+            state.filter_bytes = fresh.to_bytes()
+            state.trail = []
+        online = OnlineSbev.from_bytes(rt.spec, state.sbev_bytes) if state.map_id == rt.map_id else None
+        fresh = OnlineSbev(rt.spec)
+        if online is not None:  # keep the odometry, drop the cells drawn under the old spec
+            fresh.t_s, fresh.pose_odom, fresh.velocity = online.t_s, online.pose_odom, online.velocity
+        state.sbev_bytes = fresh.to_bytes()
+        state.map_version, state.map_id = rt.version, rt.map_id
+        return state
+
+    def _frame_out(self, rt, session_id, t_s, filt, step, timings) -> FrameOut:
+        m = step.measurement
+        timings.update({k: v for k, v in step.timings_ms.items() if k != "total"})
+        return FrameOut(
+            session_id=session_id,
+            timestamp_s=t_s,
+            pose=pose_of(filt.x) if filt.initialised else None,
+            covariance=filt.P.tolist() if filt.initialised else None,
+            node=None if m is None else m.node,
+            measurement=None
+            if m is None
+            else MeasurementOut(pose=pose_of(m.pose_map), node=m.node, distance=m.distance, accepted=step.accepted),
+            gated=m is not None and not step.accepted,
+            map_version=rt.version,
+            timings_ms=timings,
+        )
+
+    # -- stateless -------------------------------------------------------------------------
+    def localize_once(self, api_key: str | None, frame: FrameInput, rig: StereoRig | None) -> FrameOut:
+        """One frame without a session: its own S-BEV (no accumulation), no filter."""
+        t0 = time.perf_counter()
+        self.check_api_key(api_key)
+        rt = self.runtime()
+        if rig is not None:
+            self._check_rig(rig)
+        timings: dict[str, float] = {}
+        raster, points = self._payload(rt, rig, frame, timings)
+        if points is not None:
+            raster = BevAccumulator(rt.spec).push(points, np.zeros(3))
+        if raster is None:
+            raise Invalid("send an S-BEV, or a stereo pair with its calibration")
+        t = time.perf_counter()
+        m = rt.localizer.localize(raster, self.track.vote_k)
+        timings["match_regress"] = (time.perf_counter() - t) * 1e3
+        cov = covariance_map_from_vehicle(m.pose_map[2], rt.localizer.covariance_vehicle)
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        out = FrameOut(
+            session_id=None,
+            timestamp_s=frame.meta.timestamp_s if frame.meta else None,
+            pose=pose_of(m.pose_map),
+            covariance=cov.tolist(),
+            node=m.node,
+            measurement=MeasurementOut(pose=pose_of(m.pose_map), node=m.node, distance=m.distance, accepted=True),
+            gated=False,
+            map_version=rt.version,
+            timings_ms=timings,
+        )
+        self.metrics.frame("http", "stateless", out)
+        return out
+
+    def ready(self) -> tuple[bool, str]:
+        if self.maps.active is None:
+            return False, "no map is active"
+        if not self.store.ping():
+            return False, "session store does not answer"
+        return True, "ready"

@@ -1,0 +1,71 @@
+"""``sbev-client replay`` and ``sbev bev --map`` against a real server: what is served equals what
+``sbev localize`` computes offline, over HTTP and gRPC, with S-BEVs made on either side."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tests.servers import API_KEYS
+from tests.test_cli import sbev
+
+CLIENT = Path(sys.executable).parent / "sbev-client"
+
+
+def replay(*args):
+    r = subprocess.run([str(CLIENT), "replay", *map(str, args)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
+def test_replays_over_both_protocols_match_offline_localize(server, tiny_drive, tiny_bundle, tmp_path):
+    offline = tmp_path / "offline.tum"
+    sbev("localize", tiny_bundle, tiny_drive, "--out", offline)
+    ref = np.loadtxt(offline)[:30]
+    key = ("--api-key", API_KEYS[0], "--frames", 30)
+    replay(tiny_drive, "--http", server.http_url, "--out", tmp_path / "http.tum", "--json", tmp_path / "s.json", *key)
+    replay(tiny_drive, "--grpc", server.grpc_target, "--out", tmp_path / "grpc.tum", *key)
+    replay(
+        tiny_drive,
+        "--grpc",
+        server.grpc_target,
+        "--sbev-on-client",
+        "--map",
+        tiny_bundle,
+        "--out",
+        tmp_path / "local.tum",
+        *key,
+    )
+    for name in ("http", "grpc", "local"):
+        got = np.loadtxt(tmp_path / f"{name}.tum")
+        np.testing.assert_allclose(got, ref, atol=2e-4, err_msg=name)
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["frames"] == 30 and summary["node_accuracy"] > 0.9 and summary["filtered_mae_m"] < 3.0
+
+
+def test_replay_needs_one_target_and_a_map_for_client_sbevs(tiny_drive, tmp_path):
+    r = subprocess.run([str(CLIENT), "replay", str(tiny_drive)], capture_output=True, text=True)
+    assert r.returncode == 1 and "exactly one of --http" in r.stderr
+    r = subprocess.run(
+        [str(CLIENT), "replay", str(tiny_drive), "--http", "http://127.0.0.1:9", "--sbev-on-client"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 1 and "--map" in r.stderr
+    r = subprocess.run(
+        [str(CLIENT), "replay", str(tiny_drive), "--http", "http://127.0.0.1:9"], capture_output=True, text=True
+    )
+    assert r.returncode == 1 and "unreachable" in r.stderr and r.stderr.strip().count("\n") == 0
+
+
+def test_bev_in_a_bundles_spec_is_what_a_client_sends(tiny_drive, tiny_bundle, tiny_sbevs, tmp_path):
+    out = tmp_path / "bev"
+    sbev("bev", tiny_drive, "--map", tiny_bundle, "--out", out)
+    meta = json.loads((out / "sbev.json").read_text())
+    assert meta["spec"]["size_px"] == tiny_sbevs.shape[1] and meta["odometry"] == "ins"
+    for i in (0, 7, 39):
+        r = cv2.imread(str(out / f"sbev_{i:05d}.png"), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(r, tiny_sbevs[i])

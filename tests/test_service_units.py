@@ -1,0 +1,98 @@
+"""Pieces of the service that need no server: byte states, image headers, settings, wire messages."""
+
+import cv2
+import numpy as np
+import pytest
+
+from sbev.bev import BevPoints, BevSpec, OnlineSbev
+from sbev.errors import BevError
+from sbev.filter import FilterError, LocalizationFilter
+from service import images
+from service.errors import Invalid, PayloadTooLarge, SettingsError, UnsupportedMedia
+from service.sessions import SessionState
+from service.settings import load_settings
+
+
+def random_points(rng, n=400):
+    xyz = np.stack([rng.uniform(0, 20, n), rng.uniform(-8, 8, n), rng.uniform(-0.3, 2, n)], axis=1)
+    return BevPoints(xyz.astype(np.float32), rng.integers(1, 8, n).astype(np.uint8))
+
+
+def test_online_sbev_survives_bytes_exactly():
+    rng = np.random.default_rng(3)
+    spec = BevSpec(size_px=48, m_per_px=0.5, frames_accumulated=4)
+    a = OnlineSbev(spec)
+    for k in range(5):
+        a.advance(0.1 * k, 4.0, 0.2)
+        a.push(random_points(rng))
+    b = OnlineSbev.from_bytes(spec, a.to_bytes())
+    assert b.to_bytes() == a.to_bytes() and b.accumulator.frames_held == 3
+    pts = random_points(rng)
+    a.advance(0.5, 4.0, 0.2)
+    b.advance(0.5, 4.0, 0.2)
+    np.testing.assert_array_equal(a.push(pts), b.push(pts))
+    with pytest.raises(BevError, match="corrupt"):
+        OnlineSbev.from_bytes(spec, a.to_bytes()[:-5])
+    with pytest.raises(BevError, match="corrupt"):
+        OnlineSbev.from_bytes(BevSpec(size_px=48, m_per_px=0.5, frames_accumulated=2), a.to_bytes())
+
+
+def test_session_state_round_trip():
+    s = SessionState(
+        "id",
+        "car",
+        "h",
+        None,
+        1.5,
+        3,
+        "map",
+        frames=7,
+        trail=[[0.1, 1, 2, 3]],
+        filter_bytes=LocalizationFilter().to_bytes(),
+        sbev_bytes=b"\x00\x01",
+    )
+    assert SessionState.from_bytes(s.to_bytes()) == s
+
+
+def test_image_headers_are_read_before_decoding():
+    img = np.zeros((30, 50, 3), np.uint8)
+    png = cv2.imencode(".png", img)[1].tobytes()
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    assert images.header_size(png, "x") == (50, 30) == images.header_size(jpg, "x")
+    assert images.decode(jpg, "x", 100, 10_000, color=True).shape == (30, 50, 3)
+    with pytest.raises(PayloadTooLarge, match="50x30"):
+        images.decode(png, "left", 40, 10_000, color=True)
+    with pytest.raises(UnsupportedMedia, match="left: not a PNG or JPEG"):
+        images.decode(b"GIF89a", "left", 100, 10_000, color=True)
+    with pytest.raises(Invalid, match="corrupt"):
+        images.decode(png[:40] + b"\0" * 30, "left", 100, 10_000, color=True)
+
+
+def test_settings_refuse_what_cannot_run(monkeypatch):
+    monkeypatch.delenv("SBEV_ADMIN_TOKEN", raising=False)
+    with pytest.raises(SettingsError, match="SBEV_ADMIN_TOKEN"):
+        load_settings(admin=True)
+    with pytest.raises(SettingsError, match="sessions"):
+        load_settings(sessions="postgres://x")
+    monkeypatch.setenv("SBEV_API_KEYS", " a , b,")
+    assert load_settings().api_keys == ("a", "b")
+    with pytest.raises(SettingsError, match="http_port"):
+        load_settings(http_port=70000)
+
+
+def test_filter_initialise_refuses_nan():
+    f = LocalizationFilter()
+    with pytest.raises(FilterError):
+        f.initialise(np.array([0.0, np.nan, 0.0]), 1.0, 0.1)
+    assert not f.initialised
+
+
+def test_wire_messages_come_from_the_proto(monkeypatch, tmp_path):
+    from sbev import wire
+
+    m = wire.messages()
+    frame = m.Frame(session_id="s", timestamp_s=1.0, sbev_png=b"png")
+    assert m.Frame.FromString(frame.SerializeToString()).WhichOneof("image") == "sbev_png"
+    monkeypatch.setenv("SBEV_PROTO_DIR", str(tmp_path))
+    with pytest.raises(wire.WireError, match="SBEV_PROTO_DIR"):
+        wire.proto_root()
