@@ -22,6 +22,7 @@ lint: setup
 test: lint
 	$(BIN)/python -m pytest
 
+# builds the demo map once (cached in $$SBEV_CACHE or ~/.cache/sbev), then serves it to two clients
 demo: setup
 	$(BIN)/sbev demo --out demo_out
 
@@ -30,6 +31,7 @@ bench: setup
 	$(BIN)/sbev bench stereo --json bench_out/stereo.json
 	$(BIN)/sbev bench bev --json bench_out/bev.json
 	$(BIN)/sbev bench sim --json bench_out/sim.json
+	$(BIN)/sbev bench service --json bench_out/service.json
 
 clean:
-	rm -rf $(VENV) demo_out bench_out .pytest_cache .ruff_cache
+	rm -rf $(VENV) demo_out tour_out bench_out test-artifacts .pytest_cache .ruff_cache

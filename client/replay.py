@@ -69,6 +69,9 @@ def replay_drive(
     progress: bool = True,
     on_estimate=None,
     map_info_url: str | None = None,
+    stop=None,
+    bar_position: int = 0,
+    label: str | None = None,
 ) -> ReplayResult:
     """Send every frame (stereo pair, or an S-BEV made here with ``sbev_on_client``) with its INS
     velocities and GNSS fix; the live error is shown when the drive has ground truth."""
@@ -95,8 +98,12 @@ def replay_drive(
         gated = np.zeros(n, bool)
         latency = np.zeros(n)
         t_wall0 = time.monotonic()
-        bar = tqdm(range(n), desc=f"replay {drive.root.name}", unit="frame", disable=not progress)
+        desc = label or f"replay {drive.root.name}"
+        bar = tqdm(range(n), desc=desc, unit="frame", disable=not progress, position=bar_position)
         for i in bar:
+            if stop is not None and stop.is_set():  # Ctrl-C in the caller: end here, cleanly
+                n = i
+                break
             t = float(drive.timestamps_s[i])
             if realtime:
                 wait = (t - drive.timestamps_s[0]) - (time.monotonic() - t_wall0)
@@ -132,15 +139,15 @@ def replay_drive(
     truth = drive.poses_map[:n] if drive.poses_map is not None else None
     result = ReplayResult(
         drive.timestamps_s[:n].copy(),
-        poses,
-        nodes,
-        gated,
-        latency,
+        poses[:n],
+        nodes[:n],
+        gated[:n],
+        latency[:n],
         truth,
         topo.assign(truth).node if topo is not None and truth is not None else None,
     )
     result.summary = _summary(result, "http" if http else "grpc")
     if out is not None:
-        ok = np.isfinite(poses[:, 0])
-        atomic_write_text(out, tum_text(result.timestamps_s[ok], poses[ok]))
+        ok = np.isfinite(result.poses_map[:, 0])
+        atomic_write_text(out, tum_text(result.timestamps_s[ok], result.poses_map[ok]))
     return result

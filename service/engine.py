@@ -71,6 +71,7 @@ class Engine:
         self.executor = ThreadPoolExecutor(settings.cpu_workers, thread_name_prefix="sbev-cpu")
         self._local = threading.local()
         self._in_flight: asyncio.Semaphore | None = None
+        self.closing = False  # set at shutdown: live streams end so the server can drain
         self.last_sbev: dict[str, np.ndarray] = {}  # this replica's latest S-BEV per session (live page)
 
     # -- running ---------------------------------------------------------------------------

@@ -19,6 +19,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from sbev.errors import SbevError
+from service.deps import ApiKey, EngineDep
 from service.engine import Engine, FrameInput
 from service.errors import BadRequest, Invalid, PayloadTooLarge, ServiceError, Unauthorized, UnsupportedMedia
 from service.schemas import (
@@ -98,14 +99,6 @@ class RequestTimer:
 
 
 # -- dependencies ---------------------------------------------------------------------------
-def get_engine(request: Request) -> Engine:
-    return request.app.state.engine
-
-
-EngineDep = Annotated[Engine, Depends(get_engine)]
-ApiKey = Annotated[str | None, Header(alias="X-API-Key", description="client API key, where the server needs one")]
-
-
 def require_admin(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
     token = request.app.state.engine.settings.admin_token
     given = (authorization or "").removeprefix("Bearer ").strip()
@@ -361,6 +354,13 @@ def create_app(engine: Engine) -> FastAPI:
         body = engine.metrics.render(count, rt.version if rt else 0)
         return Response(body, media_type="text/plain; version=0.0.4")
 
+    from fastapi.staticfiles import StaticFiles
+
+    from service import live
+
+    app.state.live = live.LiveView(engine)
+    app.include_router(live.router)
+    app.mount("/static", StaticFiles(directory=live.STATIC), name="static")
     app.include_router(v1)
     if settings.admin:
         app.include_router(admin)

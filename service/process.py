@@ -44,13 +44,15 @@ def start_server(
     args: tuple = (),
     map_store: Path | None = None,
     timeout_s: float = 120.0,
+    http_port: int = 0,
+    grpc_port: int = 0,
 ) -> ServerProcess:
-    """Any free ports; ``env`` adds SBEV_* settings; the log goes to ``workdir``."""
+    """Ports 0: any free ones; ``env`` adds SBEV_* settings; the log goes to ``workdir``."""
     workdir.mkdir(parents=True, exist_ok=True)
     stamp = time.time_ns()
     ready, log = workdir / f"ready-{stamp}.json", workdir / f"server-{stamp}.log"
     store = map_store or workdir / "maps"
-    cmd = [sys.executable, "-m", "sbev.cli.main", "serve", "--http-port", "0", "--grpc-port", "0"]
+    cmd = [sys.executable, "-m", "sbev.cli.main", "serve", "--http-port", str(http_port), "--grpc-port", str(grpc_port)]
     cmd += ["--map-store", str(store), "--ready-file", str(ready), *map(str, args)]
     if bundle is not None:
         cmd += ["--map", str(bundle)]

@@ -40,6 +40,11 @@ def _uvicorn_server(config):
     return Server(config)
 
 
+def _stop(http, engine: Engine) -> None:
+    engine.closing = True
+    http.should_exit = True
+
+
 async def serve(settings: Settings, engine: Engine | None = None, on_ready=None) -> None:
     import uvicorn
     from grpc_health.v1 import health_pb2
@@ -60,7 +65,7 @@ async def serve(settings: Settings, engine: Engine | None = None, on_ready=None)
     http = _uvicorn_server(config)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, lambda: setattr(http, "should_exit", True))
+        loop.add_signal_handler(sig, lambda: _stop(http, engine))
     grpc_server = health = None
     if settings.grpc_port is not None:
         grpc_server, health, port = build_server(engine, f"{settings.host}:{settings.grpc_port}")

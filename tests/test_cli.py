@@ -61,15 +61,15 @@ def test_bench_commands_write_json(tmp_path):
     assert 0.5 < st["density_default"] <= 1.0 and st["config"]["wls"] is True
 
 
-def test_topo_and_demo(tmp_path):
+def test_topo_and_tour(tmp_path):
     r = sbev("topo", "kitti00", "--out", tmp_path / "topo")
     assert "180 nodes" in r.stdout or "nodes" in r.stdout
     nodes = json.loads((tmp_path / "topo" / "nodes.json").read_text())
     assert nodes["nodes"] == len(nodes["nodes"]) if isinstance(nodes["nodes"], int) else True
     assert (tmp_path / "topo" / "topo.png").stat().st_size > 10000
-    sbev("demo", "--out", tmp_path / "demo")
+    sbev("tour", "--out", tmp_path / "tour")
     for name in ("kitti00/topo.png", "motorcycle_disparity.png", "street_sbev.png"):
-        assert (tmp_path / "demo" / name).stat().st_size > 10000
+        assert (tmp_path / "tour" / name).stat().st_size > 10000
 
 
 def test_sim_command_preview_and_errors(tmp_path):

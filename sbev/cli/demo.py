@@ -1,56 +1,162 @@
-"""``sbev demo`` (``make demo``): the offline pipeline on what ships with the package."""
+"""``sbev demo`` (``make demo``): from nothing to a live localization service driven by two clients.
+
+1. the demo map: the synthetic world on the real KITTI 00 route, 1 km mapped once in clear weather
+   (``demo`` preset), built only when not cached;
+2. ``sbev serve`` (HTTP and gRPC, in-memory sessions) with the live map page at ``/``;
+3. two simulated clients at real-time speed, in weathers the map never saw: a car over HTTP in fog
+   and a delivery robot on the sidewalk over gRPC in rain;
+4. a table per client: frames, node accuracy, filtered error against ground truth, latency.
+
+Ctrl-C stops the clients, then the server (which drains), and exits.
+"""
 
 from __future__ import annotations
 
+import threading
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from sbev.bench import motorcycle_pair
-from sbev.bev import BevAccumulator, BevSpec, project_to_vehicle
-from sbev.camera import RIG_PRESETS
-from sbev.cli.topo import run_topo
-from sbev.datasets import open_drive
-from sbev.pipeline import drive_sbevs
-from sbev.plots import plot_disparity, plot_sbev
-from sbev.scenes import PlanarStreet
-from sbev.sim.preview import preview
-from sbev.sim.run import simulate
+from sbev.evaluation.cache import build_map, default_cache_dir, simulated_drive
 from sbev.sim.scene import SimConfig
-from sbev.stereo import StereoMatcher, bad_pixel_rate
+
+WORLD = dict(route="kitti00", seed=7, resolution="half")
 
 
-def run_demo(out: Path) -> None:
+@dataclass(frozen=True)
+class DemoClient:
+    name: str
+    protocol: str  # http or grpc
+    sim: SimConfig
+
+
+def demo_clients(frames: int) -> list[DemoClient]:
+    return [
+        DemoClient(
+            "car (HTTP, fog)", "http", SimConfig(**WORLD, vehicle="V2", weather="fog", start_m=100.0, frames=frames)
+        ),
+        DemoClient(
+            "robot (gRPC, rain)",
+            "grpc",
+            SimConfig(**WORLD, vehicle="R1", rig="robot", weather="rain", start_m=100.0, frames=frames),
+        ),
+    ]
+
+
+def _map_drive_config(length_m: float) -> SimConfig:
+    return SimConfig(**WORLD, vehicle="V1", weather="clone", length_m=length_m)
+
+
+def demo_map(cache: Path, preset: str, length_m: float, workers: int) -> Path:
+    """The map bundle, from the cache when it is there (seconds), else simulated and trained."""
+    try:
+        from models.config import resolve
+    except ImportError as exc:
+        from sbev.errors import ConfigError
+
+        raise ConfigError(f"building the demo map needs the training extras ({exc}); or pass --map") from None
+    t = time.perf_counter()
+    drive = simulated_drive(cache, _map_drive_config(length_m), workers, True)
+    bundle = build_map(cache, resolve(preset, threads=workers), [drive], progress=True)
+    print(f"demo map ready in {time.perf_counter() - t:.0f} s: {bundle}")
+    return bundle
+
+
+def _table(rows: list[tuple[str, dict]]) -> str:
+    head = f"{'client':22s} {'frames':>6s} {'node acc':>9s} {'filtered err':>13s} {'lat/long':>13s}"
+    head += f" {'p50 ms':>7s} {'p99 ms':>7s}"
+    lines = [head, "-" * len(head)]
+
+    def f(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
+    for name, s in rows:
+        acc = None if s.get("node_accuracy") is None else 100 * s["node_accuracy"]
+        latlong = (
+            "-"
+            if s.get("filtered_mae_lat_m") is None
+            else f"{s['filtered_mae_lat_m']:.2f}/{s['filtered_mae_long_m']:.2f} m"
+        )
+        lines.append(
+            f"{name:22s} {s['frames']:6d} {f(acc, '8.1f') + '%':>9s} {f(s.get('filtered_mae_m'), '11.2f') + ' m':>13s} "
+            f"{latlong:>13s} {f(s.get('latency_ms_p50'), '7.1f'):>7s} {f(s.get('latency_ms_p99'), '7.1f'):>7s}"
+        )
+    return "\n".join(lines)
+
+
+def run_demo(
+    out: Path,
+    cache: Path | None,
+    map_path: Path | None,
+    preset: str,
+    length_m: float,
+    frames: int,
+    realtime: bool,
+    http_port: int,
+    grpc_port: int,
+    keep_serving: bool,
+    workers: int,
+) -> dict:
+    from client.replay import replay_drive
+    from sbev.io import atomic_write_json
+    from service.process import start_server
+
+    cache = Path(cache or default_cache_dir())
     out.mkdir(parents=True, exist_ok=True)
-    print("1/4 topological map of the real KITTI 00 route")
-    run_topo("kitti00", out / "kitti00", "urban")
-
-    print("2/4 stereo depth (SGBM+WLS) on the Middlebury 2014 Motorcycle pair")
-    left, right, gt = motorcycle_pair()
-    disp, valid = StereoMatcher().disparity(left, right)
-    bad2 = bad_pixel_rate(disp, valid, gt)
-    plot_disparity(out / "motorcycle_disparity.png", left, disp, valid, f"SGBM+WLS, bad2 = {bad2:.3f}")
-    print(f"    bad2 = {bad2:.4f} -> {out / 'motorcycle_disparity.png'}")
-
-    print("3/4 a five-frame S-BEV of an analytic street seen by the KITTI rig")
-    rig = RIG_PRESETS["kitti"]
-    spec = BevSpec()
-    acc = BevAccumulator(spec)
-    street = PlanarStreet()
-    raster = None
-    for k in range(spec.frames_accumulated):
-        depth, ids = street.render(rig, x_offset_m=1.0 * k)
-        raster = acc.push(project_to_vehicle(depth, ids, rig, spec), np.array([1.0 * k, 0.0, 0.0]))
-    plot_sbev(out / "street_sbev.png", raster, spec.m_per_px, "S-BEV, 5 frames accumulated")
-    print(f"    -> {out / 'street_sbev.png'}")
-    print("4/4 a synthetic drive on the KITTI 00 route in fog, and its S-BEVs from stereo depth")
-    config = SimConfig(route="kitti00", seed=7, vehicle="V1", weather="fog", frames=40, start_m=150.0)
-    drive_dir = simulate(config, out / "kitti00_fog", workers=2)
-    drive = open_drive(drive_dir)
-    *_, (_, last) = drive_sbevs(drive, spec, drive.label_segmenter(), depth="stereo")  # the whole drive, keep the last
-    plot_sbev(out / "kitti00_fog_sbev.png", last, spec.m_per_px, "S-BEV from SGBM+WLS depth, frame 39 (fog)")
-    preview(config, out / "kitti00_preview.png", frame=39)
-    print(
-        f"    drive -> {drive_dir}, S-BEV -> {out / 'kitti00_fog_sbev.png'}, weathers -> {out / 'kitti00_preview.png'}"
+    bundle = map_path or demo_map(cache, preset, length_m, workers)
+    clients = demo_clients(frames)
+    drives = [simulated_drive(cache, c.sim, workers, True) for c in clients]
+    server = start_server(
+        bundle, out / "server", env={"SBEV_SESSIONS": "memory"}, http_port=http_port, grpc_port=grpc_port
     )
-    print(f"demo outputs in {out}/")
+    stop = threading.Event()
+    results: dict[str, dict] = {}
+    errors: list[str] = []
+    try:
+        print(f"\nlive map: {server.http_url}/   (HTTP {server.http_url}, gRPC {server.grpc_target})\n", flush=True)
+
+        def drive(k: int) -> None:
+            c = clients[k]
+            try:
+                r = replay_drive(
+                    drives[k],
+                    http=server.http_url if c.protocol == "http" else None,
+                    grpc_target=server.grpc_target if c.protocol == "grpc" else None,
+                    map_info_url=server.http_url,
+                    realtime=realtime,
+                    out=out / f"{c.sim.vehicle}.tum",
+                    vehicle_id=c.name.split()[0] + "-" + c.sim.vehicle,
+                    stop=stop,
+                    bar_position=k,
+                    label=c.name,
+                )
+                results[c.name] = r.summary
+            except Exception as exc:  # shown in the table's place, never swallowed
+                errors.append(f"{c.name}: {type(exc).__name__}: {exc}")
+
+        threads = [threading.Thread(target=drive, args=(k,), daemon=True) for k in range(len(clients))]
+        for th in threads:
+            th.start()
+        try:
+            while any(th.is_alive() for th in threads):
+                time.sleep(0.2)
+            if keep_serving:
+                print(f"drives done; still serving {server.http_url}/ until Ctrl-C", flush=True)
+                while True:
+                    time.sleep(1.0)
+        except KeyboardInterrupt:
+            print("\nCtrl-C: stopping the clients and the server", flush=True)
+            stop.set()
+            for th in threads:
+                th.join(30)
+    finally:
+        stop.set()
+        rc = server.stop()
+    rows = [(c.name, results[c.name]) for c in clients if c.name in results]
+    print("\n" + _table(rows))
+    for e in errors:
+        print("error:", e)
+    summary = {"bundle": str(bundle), "clients": dict(rows), "errors": errors, "server_exit": rc}
+    atomic_write_json(out / "demo.json", summary)
+    print(f"\ntrajectories (TUM) and demo.json in {out}/; server stopped (exit {rc})")
+    return summary

@@ -110,7 +110,9 @@ def bench_bev_cmd(
 @bench_app.command("service")
 def bench_service_cmd(
     json_path: Annotated[Path, typer.Option("--json", help="where to write the figures")],
-    map_path: Annotated[Path, typer.Option("--map", help="bundle to serve")],
+    map_path: Annotated[
+        Path | None, typer.Option("--map", help="bundle to serve (default: the demo map, built if not cached)")
+    ] = None,
     drive: Annotated[
         Path | None, typer.Option(help="drive whose frames are sent (default: 40 simulated half-res car frames)")
     ] = None,
@@ -122,6 +124,11 @@ def bench_service_cmd(
     from client.bench import bench_service
     from sbev.io import atomic_write_json
 
+    if map_path is None:
+        from sbev.cli.demo import demo_map
+        from sbev.evaluation.cache import default_cache_dir
+
+        map_path = demo_map(default_cache_dir(), "demo", 1000.0, 2)
     result = bench_service(map_path, drive, sessions, frames, stereo_frames=stereo_frames)
     atomic_write_json(json_path, result)
     for r in result["scenarios"]:
@@ -300,11 +307,33 @@ def serve_cmd(
 
 
 @app.command("demo")
-def demo_cmd(out: Annotated[Path, typer.Option("--out")] = Path("demo_out")) -> None:
-    """The offline pipeline on embedded data: topological map, stereo depth, an S-BEV."""
+def demo_cmd(
+    out: Annotated[Path, typer.Option("--out", help="trajectories, demo.json, server log")] = Path("demo_out"),
+    cache: Annotated[
+        Path | None, typer.Option(help="drives and maps are kept here [$SBEV_CACHE, ~/.cache/sbev]")
+    ] = None,
+    map_path: Annotated[Path | None, typer.Option("--map", help="serve this bundle instead of the demo map")] = None,
+    preset: Annotated[str, typer.Option(help="map preset when the demo map is built")] = "demo",
+    length_m: Annotated[float, typer.Option(help="mapped length of the KITTI 00 route, metres")] = 1000.0,
+    frames: Annotated[int, typer.Option(min=2, help="frames each client sends (10 per second)")] = 300,
+    realtime: Annotated[bool, typer.Option(help="send at the camera rate (10 Hz), not as fast as answered")] = True,
+    http_port: Annotated[int, typer.Option(help="0: any free port")] = 8000,
+    grpc_port: Annotated[int, typer.Option(help="0: any free port")] = 50051,
+    keep_serving: Annotated[bool, typer.Option(help="keep the service up after the drives, until Ctrl-C")] = False,
+    workers: Annotated[int, typer.Option(min=1, help="processes/threads for simulation and training")] = 2,
+) -> None:
+    """Build (or reuse) the demo map, serve it, drive a car (HTTP, fog) and a robot (gRPC, rain)."""
     from sbev.cli.demo import run_demo
 
-    run_demo(out)
+    run_demo(out, cache, map_path, preset, length_m, frames, realtime, http_port, grpc_port, keep_serving, workers)
+
+
+@app.command("tour")
+def tour_cmd(out: Annotated[Path, typer.Option("--out")] = Path("tour_out")) -> None:
+    """The offline pipeline step by step on embedded data: topological map, stereo depth, S-BEVs."""
+    from sbev.cli.tour import run_tour
+
+    run_tour(out)
 
 
 def main() -> None:

@@ -92,3 +92,15 @@ def bundle_sbevs(
     os.replace(tmp, out)
     atomic_write_json(meta, {"drive": str(drive_path), "ms_per_frame": ms, "oracle": sorted(oracle)})
     return rasters, ms
+
+
+def build_map(cache: Path, conf, drives: list[Path], progress: bool) -> Path:
+    """The bundle for ``conf`` on ``drives``, built only when not cached."""
+    from models.build import main as build
+
+    key = key_of("bundle", json.loads(conf.model_dump_json()), [drive_key(p) for p in drives])
+    out = cache / "bundles" / f"{key}.tar.gz"
+    if not out.is_file():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        build(conf, drives, out, progress=progress)
+    return out

@@ -17,7 +17,7 @@ from sbev.datasets import open_drive
 from sbev.datasets.drive import Drive
 from sbev.errors import ConfigError
 from sbev.evaluation import baselines as bl
-from sbev.evaluation.cache import bundle_sbevs, default_cache_dir, drive_key, key_of, simulated_drive
+from sbev.evaluation.cache import build_map, bundle_sbevs, default_cache_dir, simulated_drive
 from sbev.evaluation.metrics import end_to_end, fine_errors, gnss_errors, node_accuracy
 from sbev.evaluation.replay import Replay, replay
 from sbev.evaluation.suite import DriveSpec, Suite
@@ -75,18 +75,6 @@ def _build_conf(suite: Suite, ablation: str, oracle: tuple[str, ...], segmenter:
     return resolve(
         suite.preset, **overrides, ablation=ablation, seed=suite.seed, oracle=oracle, segmenter_config=segmenter
     )
-
-
-def build_map(cache: Path, conf, drives: list[Path], progress: bool) -> Path:
-    """The bundle for ``conf`` on ``drives``, built only when not cached."""
-    from models.build import main as build
-
-    key = key_of("bundle", json.loads(conf.model_dump_json()), [drive_key(p) for p in drives])
-    out = cache / "bundles" / f"{key}.tar.gz"
-    if not out.is_file():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        build(conf, drives, out, progress=progress)
-    return out
 
 
 def shared_segmenter(cache: Path, bundle: Bundle) -> Path | None:

@@ -1,0 +1,43 @@
+"""``sbev demo`` (what ``make demo`` runs) end to end on the tiny map: two clients, the table, and a
+clean shutdown on Ctrl-C."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+
+def demo_cmd(tiny_bundle, tmp_path, *extra):
+    return [sys.executable, "-m", "sbev.cli.main", "demo", "--map", str(tiny_bundle), "--frames", "12",
+            "--http-port", "0", "--grpc-port", "0", "--cache", str(tmp_path / "cache"), "--out",
+            str(tmp_path / "out"), *extra]  # fmt: skip
+
+
+def test_demo_drives_two_clients_and_prints_the_table(tiny_bundle, tmp_path):
+    r = subprocess.run(demo_cmd(tiny_bundle, tmp_path, "--no-realtime"), capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "live map: http://127.0.0.1:" in r.stdout
+    assert "car (HTTP, fog)" in r.stdout and "robot (gRPC, rain)" in r.stdout and "node acc" in r.stdout
+    summary = json.loads((tmp_path / "out" / "demo.json").read_text())
+    assert summary["server_exit"] == 0 and not summary["errors"]
+    for name in ("car (HTTP, fog)", "robot (gRPC, rain)"):
+        c = summary["clients"][name]
+        assert c["frames"] == 12 and c["latency_ms_p50"] > 0 and c["filtered_mae_m"] is not None
+
+
+def test_ctrl_c_stops_everything_cleanly(tiny_bundle, tmp_path):
+    proc = subprocess.Popen(demo_cmd(tiny_bundle, tmp_path, "--keep-serving"), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    lines = []
+    deadline = time.monotonic() + 600
+    for line in proc.stdout:
+        lines.append(line)
+        if "live map:" in line or time.monotonic() > deadline:
+            break
+    time.sleep(2.0)  # the clients are driving
+    proc.send_signal(signal.SIGINT)
+    rest, _ = proc.communicate(timeout=60)
+    out = "".join(lines) + rest
+    assert proc.returncode == 0, out[-3000:]
+    assert "Ctrl-C: stopping" in out and "server stopped (exit 0)" in out
