@@ -168,6 +168,12 @@ _MULTIPART_DOC = {
 }
 
 
+def _json(model) -> Response:
+    """A response model already validated by the engine, serialised once (FastAPI would validate
+    and serialise it again: a millisecond per frame on the hot path)."""
+    return Response(model.model_dump_json(), media_type="application/json")
+
+
 # -- client routes --------------------------------------------------------------------------
 v1 = APIRouter(prefix="/v1", responses=_ERRORS)
 
@@ -200,7 +206,8 @@ async def post_frame(session_id: str, request: Request, engine: EngineDep, x_api
     engine.check_api_key(x_api_key)
     meta, files = await read_frame_form(request, FrameMeta)
     frame = FrameInput(meta=meta, **files)
-    return await engine.run(engine.process_frame, session_id, x_api_key, frame, "http")
+    out = await engine.run(engine.process_frame, session_id, x_api_key, frame, "http")
+    return _json(out)
 
 
 @v1.post(
