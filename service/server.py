@@ -40,9 +40,13 @@ def _uvicorn_server(config):
     return Server(config)
 
 
-def _stop(http, engine: Engine) -> None:
+def _stop(http, engine: Engine, health) -> None:
+    """On SIGINT/SIGTERM: health NOT_SERVING at once (balancers stop sending), live streams end,
+    uvicorn drains; gRPC drains after it in :func:`serve`."""
     engine.closing = True
     http.should_exit = True
+    if health is not None:
+        asyncio.get_running_loop().create_task(health.enter_graceful_shutdown())
 
 
 async def serve(settings: Settings, engine: Engine | None = None, on_ready=None) -> None:
@@ -63,9 +67,6 @@ async def serve(settings: Settings, engine: Engine | None = None, on_ready=None)
         limit_concurrency=settings.max_in_flight * 4,
     )
     http = _uvicorn_server(config)
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, lambda: _stop(http, engine))
     grpc_server = health = None
     if settings.grpc_port is not None:
         grpc_server, health, port = build_server(engine, f"{settings.host}:{settings.grpc_port}")
@@ -73,6 +74,9 @@ async def serve(settings: Settings, engine: Engine | None = None, on_ready=None)
         await health.set("", health_pb2.HealthCheckResponse.SERVING)
         await health.set("sbev.v1.Localization", health_pb2.HealthCheckResponse.SERVING)
         log.warning("gRPC on %s:%d", settings.host, port)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, _stop, http, engine, health)
     task = asyncio.create_task(http.serve())
     while not http.started and not task.done():
         await asyncio.sleep(0.05)
@@ -85,6 +89,6 @@ async def serve(settings: Settings, engine: Engine | None = None, on_ready=None)
         await task  # returns once a signal has set should_exit and uvicorn has drained
     finally:
         if grpc_server is not None:
-            await health.enter_graceful_shutdown()  # NOT_SERVING: balancers stop sending
+            await health.enter_graceful_shutdown()  # already, when a signal stopped us
             await grpc_server.stop(settings.grace_s)
         engine.close()

@@ -91,3 +91,31 @@ def test_health_and_reflection(server):
             iter([reflection_pb2.ServerReflectionRequest(file_containing_symbol=SERVICE_NAME)])
         )
         assert next(answers).file_descriptor_response.file_descriptor_proto
+
+
+def test_health_turns_not_serving_before_shutdown_drains(tiny_bundle, tmp_path):
+    import signal
+    import threading
+
+    from tests.servers import start_server
+
+    srv = start_server(tiny_bundle, tmp_path, env={"SBEV_GRACE_S": "2"})
+    seen = []
+    with grpc.insecure_channel(srv.grpc_target) as ch:
+        watch = health_pb2_grpc.HealthStub(ch).Watch(health_pb2.HealthCheckRequest(service=SERVICE_NAME), timeout=60)
+        first = next(watch)
+        assert first.status == health_pb2.HealthCheckResponse.SERVING
+
+        def read():
+            try:
+                for msg in watch:
+                    seen.append(msg.status)
+            except grpc.RpcError:
+                pass  # the server has gone: the stream ends
+
+        reader = threading.Thread(target=read)
+        reader.start()
+        srv.proc.send_signal(signal.SIGINT)
+        reader.join(30)
+    assert srv.proc.wait(30) == 0
+    assert health_pb2.HealthCheckResponse.NOT_SERVING in seen
