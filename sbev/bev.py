@@ -340,7 +340,9 @@ class OnlineSbev:
         return self._MAGIC + head + self.accumulator.to_bytes()
 
     @classmethod
-    def from_bytes(cls, spec: BevSpec, data: bytes) -> OnlineSbev:
+    def from_bytes(cls, spec: BevSpec, data: bytes, cells: bool = True) -> OnlineSbev:
+        """The state ``to_bytes`` wrote under ``spec``; ``cells=False`` keeps only its odometry
+        (for a new spec, under which the old cells would not parse or would mean nothing)."""
         if not data.startswith(cls._MAGIC) or len(data) < len(cls._MAGIC) + 48:
             raise BevError("corrupt online S-BEV state")
         head = np.frombuffer(data, "<f8", 6, len(cls._MAGIC)).astype(np.float64)
@@ -348,5 +350,6 @@ class OnlineSbev:
         out.t_s = None if np.isnan(head[0]) else float(head[0])
         out.pose_odom = head[1:4].copy()
         out.velocity = (float(head[4]), float(head[5]))
-        out.accumulator = BevAccumulator.from_bytes(spec, data[len(cls._MAGIC) + 48 :])
+        if cells:
+            out.accumulator = BevAccumulator.from_bytes(spec, data[len(cls._MAGIC) + 48 :])
         return out

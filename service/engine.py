@@ -289,8 +289,9 @@ class Engine:
         return out
 
     def _migrate(self, state: SessionState, rt: MapRuntime) -> SessionState:
-        """A session meets a newly activated map: another map's frame restarts the filter; another
-        S-BEV spec empties the accumulator."""
+        """A session meets a newly activated map: its accumulated cells go (they were drawn under
+        the old version's S-BEV spec, which may differ), its odometry stays; another map's frame
+        also restarts the filter."""
         if state.map_version == rt.version:
             return state
         if state.map_id != rt.map_id:
@@ -298,11 +299,7 @@ class Engine:
             fresh.t_s = LocalizationFilter.from_bytes(state.filter_bytes).t_s
             state.filter_bytes = fresh.to_bytes()
             state.trail = []
-        online = OnlineSbev.from_bytes(rt.spec, state.sbev_bytes) if state.map_id == rt.map_id else None
-        fresh = OnlineSbev(rt.spec)
-        if online is not None:  # keep the odometry, drop the cells drawn under the old spec
-            fresh.t_s, fresh.pose_odom, fresh.velocity = online.t_s, online.pose_odom, online.velocity
-        state.sbev_bytes = fresh.to_bytes()
+        state.sbev_bytes = OnlineSbev.from_bytes(rt.spec, state.sbev_bytes, cells=False).to_bytes()
         state.map_version, state.map_id = rt.version, rt.map_id
         return state
 

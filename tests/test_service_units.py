@@ -33,8 +33,12 @@ def test_online_sbev_survives_bytes_exactly():
     np.testing.assert_array_equal(a.push(pts), b.push(pts))
     with pytest.raises(BevError, match="corrupt"):
         OnlineSbev.from_bytes(spec, a.to_bytes()[:-5])
+    other = BevSpec(size_px=32, m_per_px=0.5, frames_accumulated=2)
     with pytest.raises(BevError, match="corrupt"):
-        OnlineSbev.from_bytes(BevSpec(size_px=48, m_per_px=0.5, frames_accumulated=2), a.to_bytes())
+        OnlineSbev.from_bytes(other, a.to_bytes())
+    moved = OnlineSbev.from_bytes(other, a.to_bytes(), cells=False)  # a new map's spec: odometry only
+    assert moved.accumulator.frames_held == 0 and moved.t_s == a.t_s
+    np.testing.assert_array_equal(moved.pose_odom, a.pose_odom)
 
 
 def test_session_state_round_trip():
