@@ -14,12 +14,13 @@ import asyncio
 import hmac
 import threading
 import time
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
-from sbev.bev import BevAccumulator, BevPoints, OnlineSbev
+from sbev.bev import BevPoints, BevRasterizer, OnlineSbev
 from sbev.camera import StereoRig
 from sbev.filter import FilterError, LocalizationFilter
 from sbev.geometry import covariance_map_from_vehicle
@@ -34,6 +35,7 @@ from service.sessions import SessionState, SessionStore, key_hash, new_session_i
 from service.settings import Settings
 
 _CAS_ATTEMPTS = 16
+_LAST_SBEVS_KEPT = 256  # sessions whose latest S-BEV the live page can show
 
 
 def configure_threads() -> None:
@@ -72,7 +74,10 @@ class Engine:
         self._local = threading.local()
         self._in_flight: asyncio.Semaphore | None = None
         self.closing = False  # set at shutdown: live streams end so the server can drain
-        self.last_sbev: dict[str, np.ndarray] = {}  # this replica's latest S-BEV per session (live page)
+        # this replica's latest S-BEV per session, for the live page; bounded, since sessions that
+        # expire in the store are never closed here
+        self.last_sbev: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._last_sbev_lock = threading.Lock()
 
     # -- running ---------------------------------------------------------------------------
     async def run(self, fn, *args):
@@ -144,7 +149,8 @@ class Engine:
     def close_session(self, session_id: str, api_key: str | None) -> None:
         self._session(session_id, api_key)
         self.store.delete(session_id)
-        self.last_sbev.pop(session_id, None)
+        with self._last_sbev_lock:
+            self.last_sbev.pop(session_id, None)
 
     def _session_out(self, s: SessionState) -> SessionOut:
         filt = LocalizationFilter.from_bytes(s.filter_bytes)
@@ -283,10 +289,22 @@ class Engine:
         else:
             raise Conflict("session is busy with other frames; try again")
         if sbev is not None:
-            self.last_sbev[session_id] = sbev
+            self._keep_sbev(session_id, sbev)
         out.timings_ms["total"] = (time.perf_counter() - t0) * 1e3
         self.metrics.frame(protocol, "stereo" if points is not None else "sbev", out)
         return out
+
+    def latest_sbevs(self) -> list[tuple[str, np.ndarray]]:
+        """(session id, latest S-BEV) of the sessions this replica has seen lately."""
+        with self._last_sbev_lock:
+            return list(self.last_sbev.items())
+
+    def _keep_sbev(self, session_id: str, raster: np.ndarray) -> None:
+        with self._last_sbev_lock:
+            self.last_sbev[session_id] = raster
+            self.last_sbev.move_to_end(session_id)
+            while len(self.last_sbev) > _LAST_SBEVS_KEPT:
+                self.last_sbev.popitem(last=False)
 
     def _migrate(self, state: SessionState, rt: MapRuntime) -> SessionState:
         """A session meets a newly activated map: its accumulated cells go (they were drawn under
@@ -331,7 +349,7 @@ class Engine:
         timings: dict[str, float] = {}
         raster, points = self._payload(rt, rig, frame, timings)
         if points is not None:
-            raster = BevAccumulator(rt.spec).push(points, np.zeros(3))
+            raster = BevRasterizer(rt.spec).rasterize(points)
         if raster is None:
             raise Invalid("send an S-BEV, or a stereo pair with its calibration")
         t = time.perf_counter()

@@ -157,9 +157,9 @@ _MULTIPART_DOC = {
                     "type": "object",
                     "properties": {
                         "meta": {"type": "string", "description": "JSON metadata"},
-                        "left": {"type": "string", "format": "binary", "description": "left image, PNG/JPEG"},
-                        "right": {"type": "string", "format": "binary", "description": "right image, PNG/JPEG"},
-                        "sbev": {"type": "string", "format": "binary", "description": "S-BEV class-id PNG"},
+                        "left": {**_BINARY, "description": "left image, PNG/JPEG"},
+                        "right": {**_BINARY, "description": "right image, PNG/JPEG"},
+                        "sbev": {**_BINARY, "description": "S-BEV class-id PNG"},
                     },
                 }
             }

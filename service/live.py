@@ -77,7 +77,7 @@ class LiveView:
 
     def sbev_png(self, tag: str) -> bytes:
         rt = self.engine.runtime()
-        for sid, raster in list(self.engine.last_sbev.items()):
+        for sid, raster in self.engine.latest_sbevs():
             if tag_of(sid) == tag:
                 return png_bytes(rt.spec.table().colorize(raster), rgb=True)
         raise NotFound("no S-BEV of that session on this server")

@@ -108,10 +108,10 @@ class MapStore:
             if archive.is_dir():
                 staged = Path(tmp) / "bundle"
                 shutil.copytree(archive, staged)
-            else:
+                bundle = load_bundle(staged)
+            else:  # extracted into tmp and validated there, once
                 bundle = load_bundle(archive, workdir=Path(tmp))
                 staged = bundle.root
-            bundle = load_bundle(staged)
             open_runtime(0, bundle)  # probe: refuse a map that cannot answer a frame
             digest = sha256_file(archive) if archive.is_file() else None
             with self._lock:
