@@ -8,12 +8,7 @@ import cv2
 import numpy as np
 
 from sbev.bev import BevSpec
-
-
-def _pix_from_vehicle(spec: BevSpec) -> np.ndarray:
-    """3x3 affine: vehicle (x, y) -> raster (col, row) with pixel centres at integers."""
-    n, m = spec.size_px, spec.m_per_px
-    return np.array([[0.0, -1.0 / m, n / 2 - 0.5], [-1.0 / m, 0.0, n - 0.5], [0.0, 0.0, 1.0]])
+from sbev.register import pix_from_vehicle
 
 
 def warp_sbev(
@@ -27,7 +22,7 @@ def warp_sbev(
     """
     c, s = np.cos(delta[2]), np.sin(delta[2])
     old_from_new = np.array([[c, -s, delta[0]], [s, c, delta[1]], [0.0, 0.0, 1.0]])
-    pix = _pix_from_vehicle(spec)
+    pix = pix_from_vehicle(spec)
     src_from_dst = pix @ old_from_new @ np.linalg.inv(pix)
     n = spec.size_px
     return cv2.warpAffine(

@@ -30,11 +30,12 @@ from sbev.datasets.drive import Drive
 from sbev.errors import ConfigError, DatasetError, SbevError
 from sbev.geometry import angle_diff, se2_compose, se2_inverse, se2_relative
 from sbev.labels import SBEV_CLASSES
-from sbev.localizer import one_hot, rel_pose_from_output
+from sbev.localizer import one_hot, register_candidates, rel_pose_from_output
 from sbev.pipeline import drive_sbev_array
+from sbev.register import Registrar
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig, read_segmenter_config
 from sbev.stereo import StereoConfig
-from sbev.topo import TopoConfig, build_topo_map
+from sbev.topo import TopoConfig, TopoMap, build_topo_map
 
 NUM_CLASSES = SBEV_CLASSES.num_classes
 PARITY_TOL = 1e-4
@@ -383,42 +384,69 @@ def _train_regressor(
     return reg
 
 
-def _evaluate(encoder, reg, index, row_to_node, sbev, frames: Frames, nodes_map, scale) -> tuple[dict, np.ndarray]:
+def _evaluate(
+    encoder, reg, index, row_to_node, sbev, frames: Frames, nodes_map, scale, average, conf: MapBuildConfig
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """Held-out frames through retrieval and each fine pose: metrics, and the measurement
+    covariance of each fine pose (of frames matched to their node: a wrong node is an outlier
+    the filter's gate rejects, not noise to average in)."""
     test = np.nonzero(~frames.train)[0]
     if not len(test):
         raise BuildError("no held-out frames: every node has fewer than 3 frames")
     emb = _embed(encoder, sbev[test])
-    _, rows = index.search(emb, 1)
-    pred_node = row_to_node[rows[:, 0]]
+    _, rows = index.search(emb, max(5, conf.fine_pose.candidates))
+    rows_node = np.where(rows >= 0, row_to_node[np.maximum(rows, 0)], -1)
+    pred_node = rows_node[:, 0]
     true_node = frames.node[test]
     n_nodes = len(nodes_map)
 
-    def regress(nodes: np.ndarray) -> np.ndarray:
+    def regress(nodes: np.ndarray, queries: np.ndarray) -> np.ndarray:
         hot = np.zeros((len(nodes), n_nodes), np.float32)
         hot[np.arange(len(nodes)), nodes] = 1.0
         with torch.no_grad():
-            out = reg(_t(np.concatenate([hot, emb], axis=1))).cpu().numpy()
+            out = reg(_t(np.concatenate([hot, emb[queries]], axis=1))).cpu().numpy()
         return rel_pose_from_output(out, scale)
 
+    everyone = np.arange(len(test))
     truth_rel = se2_relative(nodes_map[true_node], frames.poses_map[test])
-    fine = regress(true_node)
-    est = se2_compose(nodes_map[pred_node], regress(pred_node))
-    err_vehicle = se2_relative(frames.poses_map[test], est)  # error in the true vehicle frame: long, lat, theta
-    # the measurement noise the filter assumes: frames matched to their node (a wrong node is an
-    # outlier the filter's gate rejects, not noise to average in)
-    right = pred_node == true_node
-    cov = np.cov(err_vehicle[right if right.sum() >= 3 else slice(None)].T) + np.diag([1e-4, 1e-4, 1e-6])
-    metrics = {
-        "heldout_frames": int(len(test)),
-        "node_accuracy": float(np.mean(pred_node == true_node)),
-        "mae_x_m": float(np.mean(np.abs(fine[:, 0] - truth_rel[:, 0]))),
-        "mae_y_m": float(np.mean(np.abs(fine[:, 1] - truth_rel[:, 1]))),
-        "mae_theta_deg": float(np.rad2deg(np.mean(np.abs(angle_diff(fine[:, 2], truth_rel[:, 2]))))),
-        "raw_mae_long_m": float(np.mean(np.abs(err_vehicle[:, 0]))),
-        "raw_mae_lat_m": float(np.mean(np.abs(err_vehicle[:, 1]))),
-        "raw_mae_theta_deg": float(np.rad2deg(np.mean(np.abs(err_vehicle[:, 2])))),
+    methods = {
+        "regressor": (
+            regress(true_node, everyone),
+            pred_node,
+            se2_compose(nodes_map[pred_node], regress(pred_node, everyone)),
+        )
     }
-    return metrics, cov
+    if conf.fine_pose.method == "register":
+        registrar = Registrar(average, conf.bev, SBEV_CLASSES.names, conf.fine_pose.search)
+        guess = regress(true_node, everyone)
+        fine = np.stack(
+            [registrar.register(sbev[i], int(n), g).pose_rel for i, n, g in zip(test, true_node, guess, strict=True)]
+        )
+        node, rel, _ = register_candidates(
+            registrar, sbev[test], pred_node, rows_node, regress, conf.fine_pose.candidates
+        )
+        est = se2_compose(nodes_map[node], rel)
+        topo = TopoMap(nodes_map, TopoConfig(translation_m=conf.topo_translation_m, heading_deg=conf.topo_heading_deg))
+        methods["register"] = (fine, topo.assign(est).node, est)
+    metrics: dict = {"heldout_frames": int(len(test))}
+    covariances = {}
+    for name, (fine, node, est) in methods.items():
+        err_vehicle = se2_relative(frames.poses_map[test], est)  # in the true vehicle frame: long, lat, theta
+        right = node == true_node
+        covariances[name] = np.cov(err_vehicle[right if right.sum() >= 3 else slice(None)].T) + np.diag(
+            [1e-4, 1e-4, 1e-6]
+        )
+        suffix = "" if name == "regressor" else f"_{name}"
+        metrics.update({
+            f"node_accuracy{suffix}": float(np.mean(right)),
+            f"mae_x_m{suffix}": float(np.mean(np.abs(fine[:, 0] - truth_rel[:, 0]))),
+            f"mae_y_m{suffix}": float(np.mean(np.abs(fine[:, 1] - truth_rel[:, 1]))),
+            f"mae_theta_deg{suffix}": float(np.rad2deg(np.mean(np.abs(angle_diff(fine[:, 2], truth_rel[:, 2]))))),
+            f"raw_mae_long_m{suffix}": float(np.mean(np.abs(err_vehicle[:, 0]))),
+            f"raw_mae_lat_m{suffix}": float(np.mean(np.abs(err_vehicle[:, 1]))),
+            f"raw_mae_theta_deg{suffix}": float(np.rad2deg(np.mean(np.abs(err_vehicle[:, 2])))),
+        })  # fmt: skip
+    return metrics, covariances
 
 
 def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: bool = True) -> dict:
@@ -482,7 +510,20 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
         t = time.perf_counter()
         reg = _train_regressor(encoder, sbev, frames, nodes_map, conf, scale, progress)
         timings["regressor_s"] = time.perf_counter() - t
-        held, cov = _evaluate(encoder, reg, index, row_to_node, sbev, frames, nodes_map, scale)
+        t = time.perf_counter()
+        held, covs = _evaluate(
+            encoder,
+            reg,
+            index,
+            row_to_node,
+            sbev,
+            frames,
+            nodes_map,
+            scale,
+            average.argmax(axis=-1).astype(np.uint8),
+            conf,
+        )
+        timings["evaluate_s"] = time.perf_counter() - t
         metrics.update(held)
         size = conf.bev.size_px
         metrics["encoder_onnx_max_abs_diff"] = _export(
@@ -527,7 +568,9 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
             },
             "segmenter": None,
             "segmenter_config": None,
-            "measurement_covariance": cov.tolist(),
+            "measurement_covariance": covs["regressor"].tolist(),
+            "fine_pose": json.loads(conf.fine_pose.model_dump_json()),
+            "fine_pose_covariance": {k: v.tolist() for k, v in covs.items() if k != "regressor"},
             "stereo": StereoConfig(image_scale=conf.stereo_scale).model_dump(),
             "training": {
                 **json.loads(conf.model_dump_json()),

@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from sbev.bev import BevSpec
+from sbev.register import FinePoseConfig
 
 
 class SegmenterConf(BaseModel):
@@ -75,6 +76,10 @@ class MapBuildConfig(BaseModel):
     autoencoder: AutoencoderConf = AutoencoderConf()
     regressor: RegressorConf = RegressorConf()
     augment: AugmentConf = AugmentConf()
+    fine_pose: FinePoseConfig = Field(
+        FinePoseConfig(),
+        description="the measurements' fine pose: registration seeded by the regressor, or the regressor",
+    )
     threads: int = Field(2, ge=1)
 
 

@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from sbev.bev import BevSpec
 from sbev.errors import SbevError
+from sbev.register import FinePoseConfig
 
 FORMAT_VERSION = 1
 MAX_MEMBERS = 64
@@ -81,7 +82,10 @@ class Manifest(BaseModel):
     regressor: ModelSpec
     segmenter: ModelSpec | None = None
     segmenter_config: dict[str, Any] | None = None  # OnnxSegmenterConfig fields, model_path relative
-    measurement_covariance: tuple[tuple[float, float, float], ...]
+    measurement_covariance: tuple[tuple[float, float, float], ...]  # of the regressor's fine pose
+    # maps made before registration existed say nothing: their measurements are the regressor's
+    fine_pose: FinePoseConfig = FinePoseConfig(method="regressor")
+    fine_pose_covariance: dict[str, tuple[tuple[float, float, float], ...]] = {}  # method -> its covariance
     stereo: dict[str, Any]
     training: dict[str, Any]
     metrics: dict[str, Any] = {}
@@ -295,7 +299,14 @@ def _validate(root: Path, source: Path) -> Bundle:
             raise BundleError(f"{m.node_average}: must be {len(m.nodes)}x{size}x{size} uint8 class ids")
     if [n.id for n in m.nodes] != list(range(len(m.nodes))):
         raise BundleError(f"{source}: node ids must be 0..{len(m.nodes) - 1} in order")
-    cov = np.array(m.measurement_covariance)
-    if cov.shape != (3, 3) or not np.allclose(cov, cov.T) or np.any(np.linalg.eigvalsh(cov) <= 0):
-        raise BundleError(f"{source}: measurement_covariance must be a symmetric positive-definite 3x3 matrix")
+    for name, value in [("measurement_covariance", m.measurement_covariance)] + [
+        (f"fine_pose_covariance.{k}", v) for k, v in m.fine_pose_covariance.items()
+    ]:
+        cov = np.array(value)
+        if cov.shape != (3, 3) or not np.allclose(cov, cov.T) or np.any(np.linalg.eigvalsh(cov) <= 0):
+            raise BundleError(f"{source}: {name} must be a symmetric positive-definite 3x3 matrix")
+    if m.fine_pose.method != "regressor" and m.fine_pose.method not in m.fine_pose_covariance:
+        raise BundleError(f"{source}: fine_pose {m.fine_pose.method!r} has no entry in fine_pose_covariance")
+    if m.fine_pose.method == "register" and m.node_average is None:
+        raise BundleError(f"{source}: fine_pose 'register' needs node_average rasters")
     return Bundle(manifest=m, root=root, source=source)

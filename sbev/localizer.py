@@ -1,18 +1,26 @@
 """The localizer: S-BEV -> embedding (ONNX encoder) -> nearest map embedding (FAISS) -> node,
 then [one-hot(node), embedding] -> pose relative to the node (ONNX regressor) -> global pose.
 
+With ``fine_pose="register"`` (the bundle says which, the caller may override) the regressor's
+pose is only the first guess: the S-BEV is registered against the reference S-BEV of each of
+the nearest distinct nodes (:mod:`sbev.register`), the best agreement wins, and the measurement's
+node is the map node nearest to the pose that results.
+
 Safe to call from several threads: onnxruntime sessions and FAISS searches only read.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from sbev.bundle import Bundle, BundleError
 from sbev.errors import BevError
-from sbev.geometry import se2_compose, wrap_angle
+from sbev.geometry import se2_compose, se2_relative, wrap_angle
+from sbev.register import Registrar
+from sbev.topo import TopoConfig, TopoMap
 
 
 def one_hot(rasters: np.ndarray, num_classes: int) -> np.ndarray:
@@ -38,6 +46,7 @@ class Measurement:
     pose_map: np.ndarray  # (3,) node * rel
     distance: float  # squared L2 embedding distance to the chosen node's nearest row
     candidates: tuple[tuple[int, float], ...]  # (node, distance) of the k nearest rows searched
+    score: float | None = None  # registration agreement (fine_pose="register"), else None
 
 
 def vote_nodes(rows_node: np.ndarray) -> np.ndarray:
@@ -76,8 +85,56 @@ def nodes_in_prior(
     return np.nonzero((m2 <= chi2) & heading_ok)[0]
 
 
+FINE_POSES = ("regressor", "register")
+
+
+def prior_window_m(node_theta_rad: np.ndarray, cov_map: np.ndarray, sigmas: float, margin_m: float = 1.0) -> np.ndarray:
+    """(M, 2) half-widths along each node's x and y that hold ``sigmas`` standard deviations of
+    position covariances ``cov_map`` (M, 3, 3) given in the map frame, plus ``margin_m``."""
+    c, s = np.cos(node_theta_rad), np.sin(node_theta_rad)
+    xx, yy, xy = cov_map[:, 0, 0], cov_map[:, 1, 1], cov_map[:, 0, 1]
+    along = c * c * xx + 2 * c * s * xy + s * s * yy  # u' S u for the node's axes u = (c, s), (-s, c)
+    across = s * s * xx - 2 * c * s * xy + c * c * yy
+    return (
+        np.stack([sigmas * np.sqrt(np.maximum(along, 0)), sigmas * np.sqrt(np.maximum(across, 0))], axis=1) + margin_m
+    )
+
+
+def register_candidates(
+    registrar: Registrar,
+    rasters: np.ndarray,
+    nodes: np.ndarray,
+    rows_node: np.ndarray,
+    regress: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    n_candidates: int,
+    windows: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Per query: register against the chosen node and the next distinct retrieved nodes (up to
+    ``n_candidates`` in all), each from the guess ``regress(nodes, query_ids)`` gives for that
+    node (and within ``windows(nodes, query_ids)`` (M, 2) half-windows in metres where given);
+    keep the best coarse agreement and refine it. Returns the nodes, poses relative to them and
+    the scores."""
+    cands = [
+        list(dict.fromkeys([int(nodes[i])] + [int(n) for n in rows_node[i] if n >= 0]))[:n_candidates]
+        for i in range(len(nodes))
+    ]
+    flat_q = np.concatenate([np.full(len(c), i) for i, c in enumerate(cands)])
+    flat_n = np.concatenate([np.array(c, np.int64) for c in cands])
+    guesses = regress(flat_n, flat_q)
+    halves = windows(flat_n, flat_q) if windows is not None else None
+    best_node, best_rel = nodes.copy(), np.zeros((len(nodes), 3))
+    best_score = [float("-inf")] * len(nodes)
+    start = 0
+    for q, c in enumerate(cands):
+        part = slice(start, start + len(c))
+        i, r = registrar.register_best(rasters[q], c, guesses[part], None if halves is None else halves[part])
+        best_node[q], best_rel[q], best_score[q] = c[i], r.pose_rel, r.score
+        start += len(c)
+    return best_node, best_rel, best_score
+
+
 class Localizer:
-    def __init__(self, bundle: Bundle, intra_op_threads: int = 1, k: int = 5):
+    def __init__(self, bundle: Bundle, intra_op_threads: int = 1, k: int = 5, fine_pose: str | None = None):
         import faiss
         import onnxruntime as ort
 
@@ -89,8 +146,24 @@ class Localizer:
         self.row_to_node = bundle.row_to_node()
         self.k = max(1, min(k, m.faiss_rows))
         self.scale_m = float(m.training.get("pose_scale_m", 1.0))
+        self.fine_pose = fine_pose or m.fine_pose.method
+        if self.fine_pose not in FINE_POSES:
+            raise BevError(f"fine pose {self.fine_pose!r}: known are {', '.join(FINE_POSES)}")
         # (long, lat, theta) noise of a measurement whose node is right; wrong nodes are the gate's job
-        self.covariance_vehicle = np.asarray(m.measurement_covariance, dtype=np.float64)
+        cov = m.measurement_covariance if self.fine_pose == "regressor" else m.fine_pose_covariance.get(self.fine_pose)
+        if cov is None:
+            raise BundleError(
+                f"{bundle.source}: the map has no measurement covariance for fine pose {self.fine_pose!r}"
+            )
+        self.covariance_vehicle = np.asarray(cov, dtype=np.float64)
+        self.registrar: Registrar | None = None
+        references = bundle.node_average()
+        if self.fine_pose == "register":
+            if references is None:
+                raise BundleError(f"{bundle.source}: registration needs the map's node_average rasters")
+            self.registrar = Registrar(references, self.spec, m.class_names, m.fine_pose.search)
+        self.register_candidates = m.fine_pose.candidates
+        self.topo = TopoMap(self.nodes_map, TopoConfig(**m.topo))
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = intra_op_threads
         opts.inter_op_num_threads = 1
@@ -143,30 +216,74 @@ class Localizer:
         return self._index.search(embeddings, k, params=params)
 
     def measure(
-        self, embeddings: np.ndarray, vote_k: int = 1, allowed_nodes: np.ndarray | None = None
+        self,
+        embeddings: np.ndarray,
+        vote_k: int = 1,
+        allowed_nodes: np.ndarray | None = None,
+        rasters: np.ndarray | None = None,
+        prior_map: np.ndarray | None = None,
+        prior_cov: np.ndarray | None = None,
+        prior_sigmas: float = 3.0,
     ) -> list[Measurement]:
-        """Embeddings -> node (nearest row, or a k-NN vote over ``vote_k`` rows) -> pose."""
+        """Embeddings -> node (nearest row, or a k-NN vote over ``vote_k`` rows) -> pose. With
+        registration, ``rasters`` (the S-BEVs the embeddings came from) are required, and the
+        search starts from ``prior_map`` (N, 3), a tracker's predicted poses, where given, else
+        from the regressor's pose; with ``prior_cov`` (N, 3, 3) too, it reaches ``prior_sigmas``
+        standard deviations (plus a metre) along each of the node's axes, at most the map's window."""
         k = max(self.k, vote_k)
         dist, rows = self.search(embeddings, k, allowed_nodes)
         rows_node = np.where(rows >= 0, self.row_to_node[np.maximum(rows, 0)], -1)
         nodes = vote_nodes(rows_node[:, :vote_k]) if vote_k > 1 else rows_node[:, 0]
         if np.any(nodes < 0):
             raise BevError("no map rows to search (empty prior region)")
-        rel = self.regress(nodes, embeddings)
+        scores: list[float | None] = [None] * len(nodes)
+        if self.registrar is not None:
+            if rasters is None or len(rasters) != len(embeddings):
+                raise BevError("registration needs the S-BEV rasters with their embeddings")
+            window = None
+            if prior_map is not None:
+                prior = np.asarray(prior_map, np.float64).reshape(len(embeddings), 3)
+                guess = lambda n, q: se2_relative(self.nodes_map[n], prior[q])  # noqa: E731
+                if prior_cov is not None:
+                    cov = np.asarray(prior_cov, np.float64).reshape(len(embeddings), 3, 3)
+                    window = lambda n, q: prior_window_m(self.nodes_map[n, 2], cov[q], prior_sigmas)  # noqa: E731
+            else:
+                guess = lambda n, q: self.regress(n, embeddings[q])  # noqa: E731
+            nodes, rel, scores = register_candidates(
+                self.registrar, rasters, nodes, rows_node, guess, self.register_candidates, window
+            )
+        else:
+            rel = self.regress(nodes, embeddings)
         glob = se2_compose(self.nodes_map[nodes], rel)
+        if self.registrar is not None:  # the node the pose is at (it may lie in a neighbour's cell)
+            nodes = self.topo.assign(glob).node
         out = []
         for i in range(len(embeddings)):
             own = rows_node[i] == nodes[i]
             out.append(
                 Measurement(
                     int(nodes[i]),
-                    rel[i],
+                    rel[i] if self.registrar is None else se2_relative(self.nodes_map[nodes[i]], glob[i]),
                     glob[i],
-                    float(dist[i][own][0]),
+                    float(dist[i][own][0]) if own.any() else float("nan"),
                     tuple((int(n), float(d)) for n, d in zip(rows_node[i], dist[i], strict=True) if n >= 0),
+                    scores[i],
                 )
             )
         return out
+
+    def fine_given_node(
+        self, nodes: np.ndarray, embeddings: np.ndarray, rasters: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Table II: the fine pose (N, 3) relative to given nodes, by this localizer's fine method."""
+        rel = self.regress(nodes, embeddings)
+        if self.registrar is None:
+            return rel
+        if rasters is None:
+            raise BevError("registration needs the S-BEV rasters")
+        return np.stack(
+            [self.registrar.register(r, int(n), g).pose_rel for r, n, g in zip(rasters, nodes, rel, strict=True)]
+        )
 
     def localize_batch(
         self, rasters: np.ndarray, vote_k: int = 1, allowed_nodes: np.ndarray | None = None
@@ -174,7 +291,7 @@ class Localizer:
         rasters = np.asarray(rasters)
         for r in rasters:
             self.check_raster(r)
-        return self.measure(self.encode(rasters), vote_k, allowed_nodes)
+        return self.measure(self.encode(rasters), vote_k, allowed_nodes, rasters)
 
     def localize(self, raster: np.ndarray, vote_k: int = 1, allowed_nodes: np.ndarray | None = None) -> Measurement:
         return self.localize_batch(raster[None], vote_k, allowed_nodes)[0]

@@ -30,6 +30,15 @@ class TrackConfig(BaseModel):
     gate_release_after: int = Field(
         10, ge=1, description="after this many measurements in a row rejected, search the whole map again"
     )
+    prior_seeded: bool = Field(
+        True,
+        description="registration starts from the filter's prediction while retrieval is gated, not the regressor's",
+    )
+    prior_window_sigmas: float = Field(
+        3.0,
+        ge=0.0,
+        description="prior-seeded registration searches this many sigmas of the prediction (0: the map's window)",
+    )
     use_gnss: bool = True
     use_sbev: bool = True
 
@@ -68,8 +77,9 @@ def track_step(
     gnss_sigma_m: float | None = None,
     measurement: Measurement | None = None,
 ) -> StepResult:
-    """Advance ``filt`` in place by one frame. Give the S-BEV ``raster`` or its ``embedding``, or
-    a ``measurement`` made elsewhere (a baseline's) to fuse as it is.
+    """Advance ``filt`` in place by one frame. Give the S-BEV ``raster`` (with its ``embedding``
+    when already encoded; a registering localizer needs the raster), or a ``measurement`` made
+    elsewhere (a baseline's) to fuse as it is.
 
     Inputs are checked before the filter changes (the filter itself refuses NaN and time going back).
     """
@@ -86,14 +96,24 @@ def track_step(
         accepted = filt.update_pose(t_s, meas.pose_map, localizer.covariance_vehicle)
     elif conf.use_sbev and (embedding is not None or raster is not None):
         t = time.perf_counter()
-        if embedding is None:
+        if raster is not None:
             localizer.check_raster(raster)
+        if embedding is None:
             embedding = localizer.encode(raster[None])[0]
         timings["encode"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         allowed = allowed_nodes(localizer, filt, conf)
         searched = len(localizer.nodes_map) if allowed is None else len(allowed)
-        meas = localizer.measure(embedding[None], conf.vote_k, allowed)[0]
+        seeded = conf.prior_seeded and allowed is not None
+        meas = localizer.measure(
+            embedding[None],
+            conf.vote_k,
+            allowed,
+            None if raster is None else raster[None],
+            filt.x[None] if seeded else None,
+            filt.P[None] if seeded and conf.prior_window_sigmas > 0 else None,
+            conf.prior_window_sigmas,
+        )[0]
         timings["match_regress"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         accepted = filt.update_pose(t_s, meas.pose_map, localizer.covariance_vehicle)

@@ -57,9 +57,9 @@ class MapRuntime:
         return len(self.bundle.manifest.class_names)
 
 
-def open_runtime(version: int, bundle: Bundle) -> MapRuntime:
+def open_runtime(version: int, bundle: Bundle, fine_pose: str | None = None) -> MapRuntime:
     """Start the models and index and run one probe inference through all of them."""
-    localizer = Localizer(bundle, intra_op_threads=1)
+    localizer = Localizer(bundle, intra_op_threads=1, fine_pose=fine_pose)
     segmenter = bundle.segmenter(intra_op_threads=1)
     n = localizer.spec.size_px
     try:
@@ -75,8 +75,9 @@ def open_runtime(version: int, bundle: Bundle) -> MapRuntime:
 class MapStore:
     """Thread-safe; mutations are serialised by one lock, reads of the active map take none."""
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, fine_pose: str | None = None):
         self.root = Path(root)
+        self.fine_pose = fine_pose  # None: each map's own
         (self.root / "versions").mkdir(parents=True, exist_ok=True)
         (self.root / "incoming").mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
@@ -112,7 +113,7 @@ class MapStore:
             else:  # extracted into tmp and validated there, once
                 bundle = load_bundle(archive, workdir=Path(tmp))
                 staged = bundle.root
-            open_runtime(0, bundle)  # probe: refuse a map that cannot answer a frame
+            open_runtime(0, bundle, self.fine_pose)  # probe: refuse a map that cannot answer a frame
             digest = sha256_file(archive) if archive.is_file() else None
             with self._lock:
                 version = self._next_version()
@@ -190,7 +191,7 @@ class MapStore:
 
     def _open(self, version: int) -> MapRuntime:
         try:
-            return open_runtime(version, load_bundle(self._dir(version)))
+            return open_runtime(version, load_bundle(self._dir(version)), self.fine_pose)
         except BundleError as exc:
             raise Invalid(f"map version {version}: {exc}") from None
 

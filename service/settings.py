@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -37,6 +37,9 @@ class Settings(BaseSettings):
     max_in_flight: int = Field(64, ge=1, description="frames being worked on at once; more wait")
     trail_length: int = Field(100, ge=0, description="poses kept per session for the live page")
     grace_s: float = Field(5.0, ge=0, description="shutdown: time for requests in flight to finish")
+    fine_pose: Literal["map", "regressor", "register"] = Field(
+        "map", description="fine pose of S-BEV measurements: the map's own (its manifest), or one named"
+    )
 
     @field_validator("api_keys", mode="before")
     @classmethod

@@ -13,6 +13,7 @@ from models.build import BuildError, main, split_frames
 from models.config import resolve
 from sbev.bundle import BundleError, load_bundle
 from sbev.datasets import open_drive
+from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_relative
 from sbev.localizer import Localizer
 from sbev.pipeline import drive_sbevs
@@ -46,20 +47,25 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
     )
     sbev = np.stack([r for _, r in drive_sbevs(d, m.bev_spec, seg, "stereo")])
     test = np.nonzero(~frames.train)[0]
-    loc = Localizer(bundle)
-    meas = loc.localize_batch(sbev[test])
-    pred = np.array([x.node for x in meas])
-    accuracy = np.mean(pred == frames.node[test])
-    assert accuracy > 0.9
-    assert accuracy == pytest.approx(m.metrics["node_accuracy"], abs=0.03)  # ONNX agrees with torch
     truth = se2_relative(bundle.nodes_map[frames.node[test]], d.poses_map[test])
-    fine = loc.regress(frames.node[test], loc.encode(sbev[test]))
-    mae_x, mae_y = np.abs(fine[:, 0] - truth[:, 0]).mean(), np.abs(fine[:, 1] - truth[:, 1]).mean()
-    mae_theta = np.rad2deg(np.abs(angle_diff(fine[:, 2], truth[:, 2])).mean())
-    assert mae_x == pytest.approx(m.metrics["mae_x_m"], abs=0.05)
-    assert mae_y < 1.0 and mae_theta < 5.0 and mae_x < np.abs(truth[:, 0]).mean()  # better than guessing the node
-    glob = np.array([x.pose_map for x in meas])
-    assert np.median(np.linalg.norm(glob[:, :2] - d.poses_map[test, :2], axis=1)) < 3.0
+    assert m.fine_pose.method == "register" and "register" in m.fine_pose_covariance
+    for method, suffix in (("regressor", ""), ("register", "_register")):
+        loc = Localizer(bundle, fine_pose=method)
+        meas = loc.localize_batch(sbev[test])
+        pred = np.array([x.node for x in meas])
+        accuracy = np.mean(pred == frames.node[test])
+        assert accuracy > 0.9
+        assert accuracy == pytest.approx(m.metrics[f"node_accuracy{suffix}"], abs=0.03)  # ONNX agrees with torch
+        fine = loc.fine_given_node(frames.node[test], loc.encode(sbev[test]), sbev[test])
+        mae_x, mae_y = np.abs(fine[:, 0] - truth[:, 0]).mean(), np.abs(fine[:, 1] - truth[:, 1]).mean()
+        mae_theta = np.rad2deg(np.abs(angle_diff(fine[:, 2], truth[:, 2])).mean())
+        assert mae_x == pytest.approx(m.metrics[f"mae_x_m{suffix}"], abs=0.05)
+        assert mae_y < 1.0 and mae_theta < 5.0 and mae_x < np.abs(truth[:, 0]).mean()  # better than guessing the node
+        glob = np.array([x.pose_map for x in meas])
+        assert np.median(np.linalg.norm(glob[:, :2] - d.poses_map[test, :2], axis=1)) < 3.0
+        if method == "register":
+            assert all(x.score is not None for x in meas)
+            assert mae_x < m.metrics["mae_x_m"]  # registration refines the regressor's guess
 
 
 def test_build_is_deterministic(drive, bundle_path, tmp_path):
@@ -173,12 +179,45 @@ def test_loading_refuses_what_does_not_match(bundle_path, tmp_path):
         lambda r: rewrite_manifest(r, measurement_covariance=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]),
         "positive-definite",
     )
+    case(
+        "register-covariance",
+        lambda r: rewrite_manifest(r, fine_pose_covariance={}),
+        "no entry in fine_pose_covariance",
+    )
+    case(
+        "register-references",
+        lambda r: rewrite_manifest(r, node_average=None),
+        "needs node_average",
+    )
+    case(
+        "register-bad-covariance",
+        lambda r: rewrite_manifest(r, fine_pose_covariance={"register": [[1, 2, 0], [0, 1, 0], [0, 0, 1]]}),
+        "fine_pose_covariance.register must be",
+    )
     for name, mutate, match in cases:
         work = tmp_path / name
         shutil.copytree(root, work)
         mutate(work)
         with pytest.raises(BundleError, match=match):
             load_bundle(work)
+
+
+def test_a_map_made_before_registration_localizes_with_its_regressor(bundle_path, tmp_path):
+    root = extracted(bundle_path, tmp_path)
+    m = json.loads((root / "manifest.json").read_text())
+    for key in ("fine_pose", "fine_pose_covariance"):
+        m.pop(key)
+    (root / "manifest.json").write_text(json.dumps(m))
+    bundle = load_bundle(root)
+    assert bundle.manifest.fine_pose.method == "regressor"
+    loc = Localizer(bundle)
+    assert loc.registrar is None and np.allclose(loc.covariance_vehicle, m["measurement_covariance"])
+    raster = np.zeros((loc.spec.size_px,) * 2, np.uint8)
+    assert loc.localize(raster).score is None
+    with pytest.raises(BundleError, match="no measurement covariance for fine pose 'register'"):
+        Localizer(bundle, fine_pose="register")
+    with pytest.raises(BevError, match="fine pose 'nope'"):
+        Localizer(bundle, fine_pose="nope")
 
 
 def test_external_data_and_unsafe_archives_are_refused(bundle_path, tmp_path):

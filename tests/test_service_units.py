@@ -100,3 +100,18 @@ def test_wire_messages_come_from_the_proto(monkeypatch, tmp_path):
     monkeypatch.setenv("SBEV_PROTO_DIR", str(tmp_path))
     with pytest.raises(wire.WireError, match="SBEV_PROTO_DIR"):
         wire.proto_root()
+
+
+def test_the_fine_pose_setting_picks_each_maps_localizer(tiny_bundle, tmp_path, monkeypatch):
+    from service.maps import MapStore
+
+    monkeypatch.setenv("SBEV_FINE_POSE", "regressor")
+    assert load_settings().fine_pose == "regressor"
+    monkeypatch.setenv("SBEV_FINE_POSE", "nope")
+    with pytest.raises(SettingsError, match="fine_pose"):
+        load_settings()
+    for fine_pose, method in ((None, "register"), ("regressor", "regressor")):  # None: the map's own
+        store = MapStore(tmp_path / f"store-{method}", fine_pose)
+        store.activate(store.add_file(tiny_bundle, "test")["version"])
+        loc = store.active.localizer
+        assert loc.fine_pose == method and (loc.registrar is None) == (method == "regressor")

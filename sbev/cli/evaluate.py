@@ -20,7 +20,14 @@ def run_eval(suite_path: Path, out: Path, workers: int, cache: Path | None) -> N
 
 
 def run_localize(
-    bundle_path: Path, drive_path: Path, out: Path, use_filter: bool, gated: bool, vote_k: int, gnss: bool
+    bundle_path: Path,
+    drive_path: Path,
+    out: Path,
+    use_filter: bool,
+    gated: bool,
+    vote_k: int,
+    gnss: bool,
+    fine_pose: str | None = None,
 ) -> None:
     from sbev.bundle import load_bundle
     from sbev.datasets import open_drive
@@ -37,6 +44,7 @@ def run_localize(
         raise ConfigError(f"--out {out}: write the trajectory to a .tum or .txt file")
     bundle = load_bundle(bundle_path)
     m = bundle.manifest
+    loc = Localizer(bundle, k=max(5, vote_k), fine_pose=fine_pose)  # before the slow part: a bad choice fails now
     drive = open_drive(drive_path)
     segmenter = bundle.segmenter()
     if segmenter is None:
@@ -46,7 +54,6 @@ def run_localize(
     odometry = "ins" if drive.ins is not None and len(drive.ins.frame) == len(drive) else "auto"
     stereo = StereoConfig.model_validate(m.stereo)
     rasters, _ = drive_sbev_array(drive, m.bev_spec, segmenter, "stereo", stereo, odometry)
-    loc = Localizer(bundle, k=max(5, vote_k))
     run = replay(loc, drive, TrackConfig(vote_k=vote_k, gated=gated and use_filter, use_gnss=gnss), rasters=rasters)
     poses = run.pose_fused if use_filter else run.pose_raw
     keep = np.isfinite(poses).all(axis=1)

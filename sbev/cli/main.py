@@ -267,11 +267,14 @@ def localize_cmd(
     gated: Annotated[bool, typer.Option("--gated/--no-gated", help="search only nodes the filter allows")] = True,
     vote_k: Annotated[int, typer.Option(min=1, help="k-NN vote over this many index rows (1: nearest)")] = 5,
     gnss: Annotated[bool, typer.Option("--gnss/--no-gnss", help="fuse the drive's GNSS fixes")] = True,
+    fine_pose: Annotated[
+        str | None, typer.Option(help="regressor or register (default: the map's own, see its manifest)")
+    ] = None,
 ) -> None:
     """Localize every frame of a drive against a map and write the trajectory (TUM, for evo)."""
     from sbev.cli.evaluate import run_localize
 
-    run_localize(bundle, drive, out, use_filter, gated, vote_k, gnss)
+    run_localize(bundle, drive, out, use_filter, gated, vote_k, gnss, fine_pose)
 
 
 @app.command("serve")

@@ -45,7 +45,8 @@ def replay(
 ) -> Replay:
     """Run every frame. S-BEV measurements are made at ``measure_at`` frames (default all) from
     ``rasters`` (encoded per frame, timed as the service would) or precomputed ``embeddings``, or
-    taken from ``external`` (nodes (N,), poses (N, 3), NaN where none: a baseline's)."""
+    taken from ``external`` (nodes (N,), poses (N, 3), NaN where none: a baseline's). Give the
+    rasters with the embeddings when the localizer registers."""
     n = len(drive)
     speed, yaw, fixes = drive.sensor_rows()
     use = np.ones(n, bool) if measure_at is None else np.isin(np.arange(n), measure_at)
@@ -70,7 +71,7 @@ def replay(
             float(speed[i]),
             float(yaw[i]),
             embedding=embeddings[i] if embeddings is not None and use[i] else None,
-            raster=rasters[i] if rasters is not None and embeddings is None and use[i] else None,
+            raster=rasters[i] if rasters is not None and use[i] else None,
             gnss_xy_m=xy,
             gnss_sigma_m=sigma,
             measurement=_external(external, i) if external is not None and use[i] else None,

@@ -22,6 +22,7 @@ TARGETS = {
 }
 HARD_WEATHERS = ("fog", "rain", "night")
 SECTIONS = (  # results.json key -> report heading, in report order
+    ("fine_pose", "Fine pose options (same map, same retrieval, same filter)"),
     ("retrieval", "Retrieval options (same S-BEVs, same filter)"),
     ("ablations", "Ablations (paper Table III)"),
     ("oracle", "Oracle rows (ground truth where named)"),
@@ -110,9 +111,18 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
         "through SGBM+WLS depth and the map's segmenter (oracle rows say otherwise). Retrieval "
         f"`vote_k={suite.track.vote_k}`, `gated={suite.track.gated}`. Time: {cfg['timings_s']['total_s']:.0f} s.",
         "",
+        f"Fine pose: `{bundle.manifest.fine_pose.method}`"
+        + (
+            f" (registration against the node references of the {bundle.manifest.fine_pose.candidates} nearest "
+            "retrieved nodes, seeded by the regressor; the measurement's node is the node nearest to the "
+            "registered pose)."
+            if bundle.manifest.fine_pose.method == "register"
+            else " (the paper's regressor)."
+        ),
+        "",
         "node acc: share of frames matched to their true nearest node; x, y, θ: the fine localizer relative "
         "to the true node given the true node (Table II); raw/fused: end-to-end before/after the filter, "
-        "in the vehicle frame; ms/frame: server time of one S-BEV step (encoder, search, regressor, filter).",
+        "in the vehicle frame; ms/frame: server time of one S-BEV step (encoder, search, fine pose, filter).",
         "",
         "## Tests",
         "",

@@ -146,7 +146,7 @@ def evaluate_test(
     scored = test.scored
     run = replay(localizer, drive, track, rasters=rasters, measure_at=scored)
     emb = localizer.encode(rasters[scored])
-    fine = localizer.regress(true_node[scored], emb)
+    fine = localizer.fine_given_node(true_node[scored], emb, rasters[scored])
     truth_rel = se2_relative(bundle.nodes_map[true_node[scored]], truth[scored])
     metrics = {
         **_metrics(truth, true_node, run, scored),
@@ -160,7 +160,7 @@ def evaluate_test(
         all_emb = np.zeros((len(drive), emb.shape[1]), np.float32)
         all_emb[scored] = emb
         for name, conf in RETRIEVAL_ROWS.items():
-            r = replay(localizer, drive, conf, embeddings=all_emb, measure_at=scored)
+            r = replay(localizer, drive, conf, rasters=rasters, embeddings=all_emb, measure_at=scored)
             retrieval[name] = _metrics(truth, true_node, r, scored)
     return TestRun(metrics, run, truth, scored), retrieval, (rasters, true_node)
 
@@ -261,7 +261,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     timings["maps_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    results: dict = {"tests": {}, "ablations": {}, "baselines": {}, "retrieval": {}, "oracle": {}}
+    results: dict = {"tests": {}, "fine_pose": {}, "ablations": {}, "baselines": {}, "retrieval": {}, "oracle": {}}
     runs: dict[str, TestRun] = {}
     loc = Localizer(base, k=max(5, suite.track.vote_k))
     mapf = _map_frames(cache, base, map_paths, split, progress) if set(suite.baselines) - {"gnss"} else None
@@ -279,6 +279,13 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
             suite, cache, base, loc, mapf, test, run.truth_map, true_node, rasters
         ).items():
             results["baselines"].setdefault(name, {})[test.name] = metrics
+    if loc.fine_pose != "regressor":  # the paper's fine pose on the same map, as its own row
+        reg_loc = Localizer(base, k=max(5, suite.track.vote_k), fine_pose="regressor")
+        results["fine_pose"]["regressor"] = {}
+        for test in tests:
+            _log(progress, f"fine pose regressor: test {test.name}")
+            run, _, _ = evaluate_test(cache, base, reg_loc, test, suite.track, (), False, progress)
+            results["fine_pose"]["regressor"][test.name] = run.metrics
     if "base" in suite.ablations:
         results["ablations"]["base"] = {k: dict(v) for k, v in results["tests"].items()}
     for name, (path, oracle) in variants.items():

@@ -1,0 +1,268 @@
+"""Fine pose by registration: slide and turn an S-BEV over a node's reference S-BEV (the node's
+usual view, in the node's frame) and keep the pose where their classes agree most.
+
+Beyond the paper: its regressor learns the pose from the embedding; here the raster itself is
+aligned, coarse to fine. At each candidate heading the query is turned about the vehicle, and
+every translation is scored at once by an FFT cross-correlation summed over class groups:
+
+    score(t) = (1 + w) * [cells whose classes agree] - w * [cells occupied in both]
+
+so a shift that lays road on building loses what one that lays road on road wins. Pure numpy
+and OpenCV, no training; thread-safe (references are cached under a lock).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+import scipy.fft as sfft
+from pydantic import BaseModel, ConfigDict, Field
+
+from sbev.bev import BevSpec
+from sbev.errors import BevError
+
+# class id -> group (0 = not scored). Classes a segmenter confuses in bad weather share a group;
+# few groups keep the FFTs few.
+_GROUPS_BY_NAME = {
+    "road": 1,
+    "lane_marking": 1,
+    "sidewalk": 2,
+    "terrain": 3,
+    "snow": 3,
+    "vegetation": 3,
+    "tree": 4,
+    "fence": 5,
+    "wall": 5,
+    "building": 5,
+    "pole": 4,
+    "traffic_sign": 4,
+    "traffic_light": 4,
+    "static_other": 5,
+}
+
+
+class RegisterConfig(BaseModel):
+    """How far from the first guess the search reaches and how finely it steps."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    search_x_m: float = Field(10.0, gt=0.0, description="half-window along the node's x around the guess")
+    search_y_m: float = Field(3.0, gt=0.0, description="half-window along the node's y around the guess")
+    search_deg: float = Field(4.0, ge=0.0, description="half-window of headings around the guess")
+    coarse_step_deg: float = Field(1.0, gt=0.0)
+    coarse_factor: int = Field(2, ge=1, le=8, description="the coarse pass runs on rasters this many times smaller")
+    fine: bool = Field(True, description="refine at full resolution around the coarse optimum")
+    fine_step_deg: float = Field(0.5, gt=0.0)
+    mismatch_weight: float = Field(1.0, ge=0.0)
+
+
+class FinePoseConfig(BaseModel):
+    """Which fine pose a map's measurements use: the paper's regressor, or registration seeded by it."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    method: Literal["regressor", "register"] = "register"
+    search: RegisterConfig = RegisterConfig()
+    candidates: int = Field(
+        3, ge=1, le=16, description="distinct retrieved nodes registered against; best agreement wins"
+    )
+
+
+@dataclass(frozen=True)
+class Registration:
+    pose_rel: np.ndarray  # (3,) vehicle in the node's frame
+    score: float  # agreement at the optimum, in full-resolution cells (higher is better)
+
+
+def class_groups(class_names: tuple[str, ...]) -> np.ndarray:
+    """Lookup table class id -> group id (0: not scored), for a map's class table."""
+    return np.array([_GROUPS_BY_NAME.get(n, 0) for n in class_names], np.uint8)
+
+
+def pix_from_vehicle(spec: BevSpec) -> np.ndarray:
+    """3x3 affine: vehicle (x, y) m -> raster (col, row) with pixel centres at integers (the
+    vehicle at the bottom centre, looking up the raster)."""
+    n, m = spec.size_px, spec.m_per_px
+    return np.array([[0.0, -1.0 / m, n / 2 - 0.5], [-1.0 / m, 0.0, n - 0.5], [0.0, 0.0, 1.0]])
+
+
+def _move(raster: np.ndarray, spec: BevSpec, theta_rad: float, shift_rc: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """The raster turned by ``theta`` about the vehicle, then shifted by whole cells:
+    out(v) = in(R(-theta) (v - s)). A vehicle at (t, theta) in a node's frame sees the node's
+    view as the turned raster shifted by t."""
+    c, s = np.cos(-theta_rad), np.sin(-theta_rad)
+    pix = pix_from_vehicle(spec)
+    turn = pix @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.linalg.inv(pix)
+    shift = np.array([[1.0, 0.0, -shift_rc[1]], [0.0, 1.0, -shift_rc[0]], [0.0, 0.0, 1.0]])
+    n = spec.size_px
+    return cv2.warpAffine(
+        raster, (turn @ shift)[:2], (n, n), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0
+    )
+
+
+def _channels(groups: np.ndarray, table: np.ndarray, factor: int) -> np.ndarray:
+    """(S, S) group ids -> (S/f, S/f, G) float32 shares of each group per (f x f) block;
+    ``table`` is the (G + 1, G) one-hot of each group id (row 0: unscored, all zero)."""
+    hot = np.take(table, groups, axis=0)
+    if factor > 1:
+        s = groups.shape[0] // factor
+        hot = cv2.resize(hot, (s, s), interpolation=cv2.INTER_AREA).reshape(s, s, table.shape[1])
+    return hot
+
+
+def _vertex(a: float, b: float, c: float) -> float:
+    """Offset of a parabola's peak through three equally spaced samples, in steps (|.| <= 0.5)."""
+    d = a - 2 * b + c
+    return 0.0 if d >= 0 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
+
+
+class _Level:
+    """One resolution: padded FFT size and the spectra of a reference."""
+
+    def __init__(self, channels: np.ndarray, pad: int, weight: float):
+        spectra = sfft.rfft2(channels, s=(pad, pad), axes=(0, 1), workers=1)  # (P, P/2+1, G)
+        self.pad = pad
+        # score = (1 + w) sum_g A_g Q_g - w (sum_g A_g)(sum_g Q_g) = sum_g Q_g [(1 + w) A_g - w sum_h A_h]
+        self.kernel = np.ascontiguousarray((1.0 + weight) * spectra - weight * spectra.sum(axis=2, keepdims=True))
+
+    def scores(self, query: np.ndarray) -> np.ndarray:
+        """score[drow, dcol] (circular indices) of the query shifted by (drow, dcol) cells."""
+        q = np.conj(sfft.rfft2(query, s=(self.pad, self.pad), axes=(0, 1), workers=1))
+        spec = np.einsum("ijg,ijg->ij", self.kernel, q)
+        return sfft.irfft2(spec, s=(self.pad, self.pad), workers=1)
+
+
+def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float, float, float]:
+    """Peak of ``score`` over the shifts ``rows`` x ``cols`` (signed cells), refined to a
+    fraction of a cell by a parabola through the peak and its neighbours."""
+    pad = score.shape[0]
+    window = score[np.ix_(rows % pad, cols % pad)]
+    i, j = np.unravel_index(int(np.argmax(window)), window.shape)
+    r, c = int(rows[i]), int(cols[j])
+    at = lambda dr, dc: float(score[(r + dr) % pad, (c + dc) % pad])  # noqa: E731
+    return float(window[i, j]), r + _vertex(at(-1, 0), at(0, 0), at(1, 0)), c + _vertex(at(0, -1), at(0, 0), at(0, 1))
+
+
+class Registrar:
+    """Registers S-BEVs against a fixed set of reference rasters (one per node)."""
+
+    FINE_WINDOW = 2  # full-resolution cells searched around the coarse optimum
+
+    def __init__(self, references: np.ndarray, spec: BevSpec, class_names: tuple[str, ...], conf: RegisterConfig):
+        if references.ndim != 3 or references.shape[1:] != (spec.size_px, spec.size_px):
+            raise BevError(f"references must be (nodes, {spec.size_px}, {spec.size_px}), got {references.shape}")
+        if spec.size_px % conf.coarse_factor:
+            raise BevError(f"S-BEV size {spec.size_px} is not divisible by coarse_factor {conf.coarse_factor}")
+        self.spec, self.conf = spec, conf
+        self._lut = class_groups(class_names)
+        self._table = np.eye(int(self._lut.max()) + 1, dtype=np.float32)[:, 1:]
+        self._references = references
+        self._cache: dict[int, tuple[_Level, _Level | None]] = {}
+        self._lock = threading.Lock()
+        n, f = spec.size_px, conf.coarse_factor
+        # correlation is circular: the pad must exceed the raster by the largest shift searched.
+        # The coarse pass searches around the guess, the fine one around a query pre-shifted there.
+        self._reach_c = int(np.ceil(max(conf.search_x_m, conf.search_y_m) / (spec.m_per_px * f))) + 2
+        self._shift_c = int(np.ceil(n / f))  # the guess itself may be this far (whole raster)
+        self._pad_c = sfft.next_fast_len(n // f + self._reach_c + 1, real=True)
+        self._pad_f = sfft.next_fast_len(n + f + self.FINE_WINDOW + 2, real=True)
+
+    def _levels(self, node: int) -> tuple[_Level, _Level | None]:
+        with self._lock:
+            got = self._cache.get(node)
+        if got is None:
+            g = self._lut[self._references[node]]
+            w = self.conf.mismatch_weight
+            coarse = _Level(_channels(g, self._table, self.conf.coarse_factor), self._pad_c, w)
+            fine = _Level(_channels(g, self._table, 1), self._pad_f, w) if self.conf.fine else None
+            got = (coarse, fine)
+            with self._lock:
+                self._cache[node] = got
+        return got
+
+    def register(
+        self, query: np.ndarray, node: int, guess_rel: np.ndarray, half_window_m: tuple[float, float] | None = None
+    ) -> Registration:
+        """The pose of the vehicle that saw ``query`` in ``node``'s frame, searched around ``guess_rel``."""
+        return self.register_best(query, [node], [guess_rel], None if half_window_m is None else [half_window_m])[1]
+
+    def register_best(
+        self,
+        query: np.ndarray,
+        nodes: list[int] | np.ndarray,
+        guesses_rel: list[np.ndarray] | np.ndarray,
+        half_windows_m: list[tuple[float, float]] | np.ndarray | None = None,
+    ) -> tuple[int, Registration]:
+        """Coarse registration against each node (from its guess; within its (x, y) half-window
+        when given, never wider than the config's), the fine pass against the best only: (index
+        of the best node, its registration)."""
+        q_groups = self._lut[query]
+        windows = half_windows_m if half_windows_m is not None else [None] * len(nodes)
+        coarse = [
+            self._coarse(q_groups, int(n), np.asarray(g, np.float64), w)
+            for n, g, w in zip(nodes, guesses_rel, windows, strict=True)
+        ]
+        i = int(np.argmax([c[0] for c in coarse]))
+        score, r, col, theta = coarse[i]
+        if self.conf.fine:
+            score, r, col, theta = self._fine(q_groups, int(nodes[i]), r, col, theta)
+        m = self.spec.m_per_px
+        # translation t (m) shows as a shift of (drow, dcol) = -(t_x, t_y) / m_per_px
+        return i, Registration(np.array([-r * m, -col * m, theta]), float(score))
+
+    def _coarse(
+        self, q_groups: np.ndarray, node: int, guess: np.ndarray, half_m: tuple[float, float] | None = None
+    ) -> tuple[float, float, float, float]:
+        """(score in full-resolution cells, row and column shift in full cells, heading) of the
+        best coarse alignment. The query is pre-shifted to the guess (whole coarse cells) and the
+        search runs around zero."""
+        c, spec = self.conf, self.spec
+        m, f = spec.m_per_px, c.coarse_factor
+        level = self._levels(node)[0]
+        pre = (int(round(-guess[0] / (m * f))), int(round(-guess[1] / (m * f))))
+        hx, hy = (
+            (c.search_x_m, c.search_y_m)
+            if half_m is None
+            else (min(half_m[0], c.search_x_m), min(half_m[1], c.search_y_m))
+        )
+        half_r = min(int(np.ceil(hx / (m * f))), self._reach_c - 1)
+        half_c = min(int(np.ceil(hy / (m * f))), self._reach_c - 1)
+        rows, cols = np.arange(-half_r, half_r + 1), np.arange(-half_c, half_c + 1)
+        best = (float("-inf"), 0.0, 0.0, float(guess[2]), 0)
+        steps = int(round(c.search_deg / c.coarse_step_deg))
+        thetas = float(guess[2]) + np.deg2rad(c.coarse_step_deg) * np.arange(-steps, steps + 1)
+        scores = []
+        for k, theta in enumerate(thetas):
+            q = _channels(_move(q_groups, spec, float(theta), (pre[0] * f, pre[1] * f)), self._table, f)
+            s, r, col = _peak(level.scores(q), rows, cols)
+            scores.append(s)
+            if s > best[0]:
+                best = (s, pre[0] + r, pre[1] + col, float(theta), k)
+        score, r_c, c_c, theta, k = best
+        if 0 < k < len(thetas) - 1:
+            theta += _vertex(*scores[k - 1 : k + 2]) * np.deg2rad(c.coarse_step_deg)
+        return score * f * f, r_c * f, c_c * f, theta
+
+    def _fine(
+        self, q_groups: np.ndarray, node: int, r: float, col: float, theta: float
+    ) -> tuple[float, float, float, float]:
+        """The coarse optimum refined at full resolution: a few cells and three headings around it."""
+        level = self._levels(node)[1]
+        step = self.conf.fine_step_deg
+        pre = (int(round(r)), int(round(col)))
+        w = np.arange(-self.FINE_WINDOW, self.FINE_WINDOW + 1)
+        found = []
+        for dt in (-step, 0.0, step):
+            th = theta + np.deg2rad(dt)
+            s, dr, dc = _peak(level.scores(_channels(_move(q_groups, self.spec, th, pre), self._table, 1)), w, w)
+            found.append((s, pre[0] + dr, pre[1] + dc, th))
+        scores = [x[0] for x in found]
+        i = int(np.argmax(scores))
+        score, r, col, theta = found[i]
+        if i == 1:
+            theta += _vertex(*scores) * np.deg2rad(step)
+        return score, r, col, theta

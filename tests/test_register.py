@@ -1,0 +1,92 @@
+"""Registration of an S-BEV against a node reference: known motions are recovered, the search
+window is respected, bad shapes are refused."""
+
+import numpy as np
+import pytest
+
+from models.augment import warp_sbev
+from sbev.bev import BevSpec
+from sbev.errors import BevError
+from sbev.labels import SBEV_CLASSES
+from sbev.localizer import prior_window_m
+from sbev.register import RegisterConfig, Registrar
+
+SPEC = BevSpec(size_px=128, m_per_px=0.25)
+NAMES = SBEV_CLASSES.names
+
+
+def street(seed: int) -> np.ndarray:
+    """A node's view: a road with sidewalks, buildings and trees beside it, poles along the kerb."""
+    rng = np.random.default_rng(seed)
+    ids = {n: i for i, n in enumerate(NAMES)}
+    a = np.zeros((SPEC.size_px, SPEC.size_px), np.uint8)
+    a[:, 54:74] = ids["road"]
+    a[:, 48:54] = a[:, 74:80] = ids["sidewalk"]
+    for _ in range(14):
+        r, c = int(rng.integers(0, 120)), int(rng.choice([rng.integers(10, 40), rng.integers(82, 112)]))
+        a[r : r + int(rng.integers(3, 9)), c : c + int(rng.integers(3, 9))] = rng.choice([ids["building"], ids["tree"]])
+    for r in rng.choice(126, 16, replace=False):
+        a[r : r + 2, 46:48] = ids["pole"]
+    return a
+
+
+def seen_from(reference: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """What a vehicle at ``rel`` in the node's frame sees of the node's view."""
+    return warp_sbev(reference, SPEC, rel)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_known_motions_are_recovered_from_a_guess_metres_off(seed):
+    ref = street(seed)
+    reg = Registrar(ref[None], SPEC, NAMES, RegisterConfig(search_x_m=5.0, search_y_m=2.0))
+    rng = np.random.default_rng(seed + 10)
+    errors = []
+    for _ in range(4):
+        rel = np.array([rng.uniform(-4, 4), rng.uniform(-1, 1), np.deg2rad(rng.uniform(-3, 3))])
+        guess = rel + np.array([rng.uniform(-2.5, 2.5), rng.uniform(-0.8, 0.8), np.deg2rad(rng.uniform(-2, 2))])
+        out = reg.register(seen_from(ref, rel), 0, guess)
+        errors.append(np.abs(out.pose_rel - rel))
+        assert np.isfinite(out.score) and out.score > 0
+    e = np.array(errors)
+    # the query was resampled to whole cells, so up to about one 0.25 m cell is the data's own error
+    assert e[:, 0].max() < 0.3 and e[:, 1].max() < 0.3
+    assert e[:, 0].mean() < 0.15 and e[:, 1].mean() < 0.15  # the guess alone was metres off
+    assert np.rad2deg(e[:, 2].max()) < 0.5
+
+
+def test_the_true_pose_beats_a_wrong_node():
+    a, b = street(3), street(4)
+    reg = Registrar(np.stack([a, b]), SPEC, NAMES, RegisterConfig())
+    query = seen_from(a, np.array([2.0, 0.3, 0.01]))
+    assert reg.register(query, 0, np.zeros(3)).score > reg.register(query, 1, np.zeros(3)).score
+
+
+def test_the_search_stays_inside_its_window():
+    ref = street(5)
+    conf = RegisterConfig(search_x_m=1.0, search_y_m=0.5, search_deg=1.0)
+    reg = Registrar(ref[None], SPEC, NAMES, conf)
+    out = reg.register(seen_from(ref, np.array([4.0, 0.0, 0.0])), 0, np.zeros(3))  # truth 4 m away
+    cell = SPEC.m_per_px * conf.coarse_factor
+    assert abs(out.pose_rel[0]) <= conf.search_x_m + 2 * cell
+    assert abs(out.pose_rel[1]) <= conf.search_y_m + 2 * cell
+
+
+def test_bad_shapes_are_refused():
+    with pytest.raises(BevError, match="references must be"):
+        Registrar(np.zeros((2, 10, 10), np.uint8), SPEC, NAMES, RegisterConfig())
+    with pytest.raises(BevError, match="divisible"):
+        Registrar(np.zeros((1, 128, 128), np.uint8), SPEC, NAMES, RegisterConfig(coarse_factor=3))
+
+
+def test_prior_window_is_the_prediction_sigmas_along_the_node_axes():
+    cov = np.diag([4.0, 1.0, 0.01])[None]  # 2 m sigma along map x, 1 m along map y
+    assert np.allclose(prior_window_m(np.array([0.0]), cov, 3.0), [[7.0, 4.0]])
+    assert np.allclose(prior_window_m(np.array([np.pi / 2]), cov, 3.0), [[4.0, 7.0]])  # node facing map y
+
+
+def test_a_narrow_window_keeps_an_ambiguous_street_to_the_plausible_shift():
+    ref = street(6)
+    reg = Registrar(ref[None], SPEC, NAMES, RegisterConfig())
+    rel = np.array([3.0, 0.4, 0.0])
+    out = reg.register(seen_from(ref, rel), 0, rel + np.array([0.8, 0.0, 0.0]), half_window_m=(1.5, 1.0))
+    assert np.abs(out.pose_rel[:2] - rel[:2]).max() < 0.3
