@@ -114,8 +114,8 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
         f"Fine pose: `{bundle.manifest.fine_pose.method}`"
         + (
             f" (registration against the node references of the {bundle.manifest.fine_pose.candidates} nearest "
-            "retrieved nodes, seeded by the regressor; the measurement's node is the node nearest to the "
-            "registered pose)."
+            "retrieved nodes, seeded by the filter's prediction while retrieval is gated and by the regressor "
+            "otherwise; the measurement's node is the node nearest to the registered pose)."
             if bundle.manifest.fine_pose.method == "register"
             else " (the paper's regressor)."
         ),
