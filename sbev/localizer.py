@@ -44,7 +44,7 @@ class Measurement:
     node: int
     pose_rel: np.ndarray  # (3,) in the node's frame
     pose_map: np.ndarray  # (3,) node * rel
-    distance: float  # squared L2 embedding distance to the chosen node's nearest row
+    distance: float  # squared L2 embedding distance to the nearest row of the node matched (registered against)
     candidates: tuple[tuple[int, float], ...]  # (node, distance) of the k nearest rows searched
     score: float | None = None  # registration agreement (fine_pose="register"), else None
 
@@ -255,17 +255,18 @@ class Localizer:
         else:
             rel = self.regress(nodes, embeddings)
         glob = se2_compose(self.nodes_map[nodes], rel)
+        matched = nodes  # the node whose rows (and reference) made the measurement: always among the rows
         if self.registrar is not None:  # the node the pose is at (it may lie in a neighbour's cell)
             nodes = self.topo.assign(glob).node
         out = []
         for i in range(len(embeddings)):
-            own = rows_node[i] == nodes[i]
+            own = rows_node[i] == matched[i]
             out.append(
                 Measurement(
                     int(nodes[i]),
                     rel[i] if self.registrar is None else se2_relative(self.nodes_map[nodes[i]], glob[i]),
                     glob[i],
-                    float(dist[i][own][0]) if own.any() else float("nan"),
+                    float(dist[i][own][0]),
                     tuple((int(n), float(d)) for n, d in zip(rows_node[i], dist[i], strict=True) if n >= 0),
                     scores[i],
                 )
