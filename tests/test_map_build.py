@@ -65,8 +65,8 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
         assert np.median(np.linalg.norm(glob[:, :2] - d.poses_map[test, :2], axis=1)) < 3.0
         if method == "register":
             assert all(x.score is not None for x in meas)
-        assert all(np.isfinite(x.distance) for x in meas)  # JSON answers carry it: never NaN
             assert mae_x < m.metrics["mae_x_m"]  # registration refines the regressor's guess
+        assert all(np.isfinite(x.distance) for x in meas)  # JSON answers carry it: never NaN
 
 
 def test_build_is_deterministic(drive, bundle_path, tmp_path):
