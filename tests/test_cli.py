@@ -112,3 +112,11 @@ def test_bench_sim_writes_one_key_per_rig_and_resolution(tmp_path):
     for key in ("car_half_fps", "car_full_fps", "robot_half_fps", "robot_full_fps", "car_half_2workers_fps"):
         assert result[key] > 0.1, key
     assert result["car_half_fps"] > result["car_full_fps"]
+
+
+def test_localize_refuses_an_unknown_fine_pose_before_any_work(tiny_bundle, tiny_drive, tmp_path):
+    r = sbev("localize", tiny_bundle, tiny_drive, "--out", tmp_path / "t.tum", "--fine-pose", "nope", check=False)
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "fine pose 'nope'" in lines[0]
+    assert not (tmp_path / "t.tum").exists()
