@@ -30,7 +30,7 @@ from sbev.datasets.drive import Drive
 from sbev.errors import ConfigError, DatasetError, SbevError
 from sbev.geometry import angle_diff, se2_compose, se2_inverse, se2_relative
 from sbev.labels import SBEV_CLASSES
-from sbev.localizer import one_hot, register_candidates, rel_pose_from_output
+from sbev.localizer import one_hot, register_candidates, register_each, rel_pose_from_output
 from sbev.pipeline import drive_sbev_array
 from sbev.register import Registrar
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig, read_segmenter_config
@@ -409,19 +409,13 @@ def _evaluate(
 
     everyone = np.arange(len(test))
     truth_rel = se2_relative(nodes_map[true_node], frames.poses_map[test])
+    fine_regressor = regress(true_node, everyone)
     methods = {
-        "regressor": (
-            regress(true_node, everyone),
-            pred_node,
-            se2_compose(nodes_map[pred_node], regress(pred_node, everyone)),
-        )
+        "regressor": (fine_regressor, pred_node, se2_compose(nodes_map[pred_node], regress(pred_node, everyone)))
     }
     if conf.fine_pose.method == "register":
         registrar = Registrar(average, conf.bev, SBEV_CLASSES.names, conf.fine_pose.search)
-        guess = regress(true_node, everyone)
-        fine = np.stack(
-            [registrar.register(sbev[i], int(n), g).pose_rel for i, n, g in zip(test, true_node, guess, strict=True)]
-        )
+        fine = register_each(registrar, sbev[test], true_node, fine_regressor)  # seeded as the localizer is
         node, rel, _ = register_candidates(
             registrar, sbev[test], pred_node, rows_node, regress, conf.fine_pose.candidates
         )

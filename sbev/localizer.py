@@ -13,13 +13,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import get_args
 
 import numpy as np
 
 from sbev.bundle import Bundle, BundleError
 from sbev.errors import BevError
 from sbev.geometry import se2_compose, se2_relative, wrap_angle
-from sbev.register import Registrar
+from sbev.register import FinePoseConfig, Registrar
 from sbev.topo import TopoConfig, TopoMap
 
 
@@ -85,7 +86,7 @@ def nodes_in_prior(
     return np.nonzero((m2 <= chi2) & heading_ok)[0]
 
 
-FINE_POSES = ("regressor", "register")
+FINE_POSES: tuple[str, ...] = get_args(FinePoseConfig.model_fields["method"].annotation)
 
 
 def prior_window_m(node_theta_rad: np.ndarray, cov_map: np.ndarray, sigmas: float, margin_m: float = 1.0) -> np.ndarray:
@@ -97,6 +98,13 @@ def prior_window_m(node_theta_rad: np.ndarray, cov_map: np.ndarray, sigmas: floa
     across = s * s * xx - 2 * c * s * xy + c * c * yy
     return (
         np.stack([sigmas * np.sqrt(np.maximum(along, 0)), sigmas * np.sqrt(np.maximum(across, 0))], axis=1) + margin_m
+    )
+
+
+def register_each(registrar: Registrar, rasters: np.ndarray, nodes: np.ndarray, guesses_rel: np.ndarray) -> np.ndarray:
+    """Each raster registered against its given node from its guess: poses (N, 3) relative to them."""
+    return np.stack(
+        [registrar.register(r, int(n), g).pose_rel for r, n, g in zip(rasters, nodes, guesses_rel, strict=True)]
     )
 
 
@@ -157,8 +165,8 @@ class Localizer:
             )
         self.covariance_vehicle = np.asarray(cov, dtype=np.float64)
         self.registrar: Registrar | None = None
-        references = bundle.node_average()
         if self.fine_pose == "register":
+            references = bundle.node_average()
             if references is None:
                 raise BundleError(f"{bundle.source}: registration needs the map's node_average rasters")
             self.registrar = Registrar(references, self.spec, m.class_names, m.fine_pose.search)
@@ -282,9 +290,7 @@ class Localizer:
             return rel
         if rasters is None:
             raise BevError("registration needs the S-BEV rasters")
-        return np.stack(
-            [self.registrar.register(r, int(n), g).pose_rel for r, n, g in zip(rasters, nodes, rel, strict=True)]
-        )
+        return register_each(self.registrar, rasters, nodes, rel)
 
     def localize_batch(
         self, rasters: np.ndarray, vote_k: int = 1, allowed_nodes: np.ndarray | None = None

@@ -7,8 +7,8 @@ every translation is scored at once by an FFT cross-correlation summed over clas
 
     score(t) = (1 + w) * [cells whose classes agree] - w * [cells occupied in both]
 
-so a shift that lays road on building loses what one that lays road on road wins. Pure numpy
-and OpenCV, no training; thread-safe (references are cached under a lock).
+so a shift that lays road on building loses what one that lays road on road wins. numpy,
+OpenCV and scipy.fft, no training; thread-safe (references are cached under a lock).
 """
 
 from __future__ import annotations
@@ -167,7 +167,6 @@ class Registrar:
         # correlation is circular: the pad must exceed the raster by the largest shift searched.
         # The coarse pass searches around the guess, the fine one around a query pre-shifted there.
         self._reach_c = int(np.ceil(max(conf.search_x_m, conf.search_y_m) / (spec.m_per_px * f))) + 2
-        self._shift_c = int(np.ceil(n / f))  # the guess itself may be this far (whole raster)
         self._pad_c = sfft.next_fast_len(n // f + self._reach_c + 1, real=True)
         self._pad_f = sfft.next_fast_len(n + f + self.FINE_WINDOW + 2, real=True)
 
