@@ -7,6 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from models.config import PhotometricConf
 from sbev.bev import BevSpec
 from sbev.register import pix_from_vehicle
 
@@ -45,13 +46,26 @@ def random_delta(rng: np.random.Generator, rotate_deg: float, lateral_m: float, 
     )
 
 
-def photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Brightness, contrast, gamma, colour cast, blur and noise on a uint8 RGB image."""
+def photometric(image: np.ndarray, rng: np.random.Generator, conf: PhotometricConf | None = None) -> np.ndarray:
+    """Generic camera changes on a uint8 RGB image: gamma, contrast, white balance, exposure (now and
+    then a dim one lit from the bottom centre, as headlights light a road), haze towards a pale grey
+    that grows up the image, blur and noise. None of it is rendered from a weather of the suites."""
+    conf = conf or PhotometricConf()
     img = image.astype(np.float32) / 255.0
-    img = img ** rng.uniform(0.6, 1.6)
-    img = (img - 0.5) * rng.uniform(0.6, 1.3) + 0.5
-    img = img * rng.uniform(0.4, 1.3) * rng.uniform(0.85, 1.15, 3)
-    if rng.random() < 0.3:
+    img = img ** rng.uniform(*conf.gamma)
+    img = (img - 0.5) * rng.uniform(*conf.contrast) + 0.5
+    img = img * rng.uniform(*conf.channel_gain, 3)
+    h, w = img.shape[:2]
+    if rng.random() < conf.low_light_p:
+        rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
+        beam = np.exp(-(((cols - w / 2) / (0.3 * w)) ** 2)) * np.clip((rows - 0.4 * h) / (0.6 * h), 0.0, 1.0)
+        img = img * (rng.uniform(*conf.low_light_gain) + rng.uniform(*conf.beam_gain) * beam[..., None])
+    else:
+        img = img * rng.uniform(*conf.exposure)
+    if rng.random() < conf.haze_p:
+        t = np.clip(1.2 - np.arange(h, dtype=np.float32) / h, 0.0, 1.0)[:, None, None] * rng.uniform(*conf.haze)
+        img = img * (1 - t) + rng.uniform(*conf.haze_level) * t
+    if rng.random() < conf.blur_p:
         img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.5, 1.5))
-    img = img + rng.normal(0, rng.uniform(0.0, 0.04), img.shape)
+    img = img + rng.normal(0, rng.uniform(0.0, conf.noise_sigma), img.shape)
     return np.clip(img * 255.0, 0, 255).astype(np.uint8)

@@ -10,16 +10,41 @@ from pydantic import BaseModel, ConfigDict, Field
 from sbev.bev import BevSpec
 from sbev.register import FinePoseConfig
 
+Range = tuple[float, float]
+
+
+class PhotometricConf(BaseModel):
+    """The segmenter's image augmentation (models.augment.photometric): ranges drawn uniformly."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    gamma: Range = (0.6, 1.6)
+    contrast: Range = (0.6, 1.3)
+    channel_gain: Range = Field((0.6, 1.4), description="per channel: white balance")
+    exposure: Range = (0.4, 1.3)
+    low_light_p: float = Field(0.3, ge=0.0, le=1.0)
+    low_light_gain: Range = (0.04, 0.25)
+    beam_gain: Range = Field((0.0, 0.6), description="extra gain at the bottom centre of a dim image")
+    haze_p: float = Field(0.25, ge=0.0, le=1.0)
+    haze: Range = Field((0.3, 0.9), description="blend weight at the top of the image")
+    haze_level: Range = (0.6, 0.9)
+    blur_p: float = Field(0.3, ge=0.0, le=1.0)
+    noise_sigma: float = Field(0.04, ge=0.0, description="at most, on a 0..1 image")
+
 
 class SegmenterConf(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     input_hw: tuple[int, int] = (96, 320)
     width: int = Field(16, ge=4)
-    epochs: int = Field(8, ge=1)
+    epochs: int = Field(12, ge=1, description="the augmentation is strong: 8 left clear weather under-fitted")
     batch_size: int = 8
     lr: float = 2e-3
     max_frames: int = Field(600, ge=1, description="at most this many training frames, evenly spaced")
+    input_norm: bool = Field(
+        True, description="normalise each image's channels in the network: exposure and white balance"
+    )
+    photometric: PhotometricConf = PhotometricConf()
 
 
 class AutoencoderConf(BaseModel):
@@ -100,7 +125,7 @@ PRESETS: dict[str, dict] = {
         bev=BevSpec(size_px=352, m_per_px=0.1),
         autoencoder=AutoencoderConf(width=32, latent_channels=8, epochs=30, samples_per_node=32),
         regressor=RegressorConf(epochs=300),
-        segmenter=SegmenterConf(input_hw=(192, 624), width=24, epochs=8, max_frames=2000),
+        segmenter=SegmenterConf(input_hw=(192, 624), width=24, max_frames=2000),
     ),
 }
 

@@ -26,9 +26,11 @@ class Residual(nn.Module):
 class SegNet(nn.Module):
     """A small encoder-decoder with skips between matching resolutions; logits at input size."""
 
-    def __init__(self, num_classes: int, width: int = 16):
+    def __init__(self, num_classes: int, width: int = 16, input_norm: bool = True):
         super().__init__()
         w = width
+        # per image and channel: a dim or tinted picture reaches the first layer like a clear one
+        self.norm = nn.InstanceNorm2d(3) if input_norm else nn.Identity()
         self.d1 = _conv(3, w, 3, 2)
         self.d2 = _conv(w, 2 * w, 3, 2)
         self.d3 = nn.Sequential(_conv(2 * w, 4 * w, 3, 2), Residual(4 * w))
@@ -38,7 +40,7 @@ class SegNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         size = x.shape[-2:]
-        a = self.d1(x)
+        a = self.d1(self.norm(x))
         b = self.d2(a)
         c = self.d3(b)
         up = nn.functional.interpolate(c, size=b.shape[-2:], mode="bilinear", align_corners=False)
