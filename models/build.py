@@ -32,7 +32,7 @@ from sbev.geometry import angle_diff, se2_compose, se2_inverse, se2_relative
 from sbev.labels import SBEV_CLASSES
 from sbev.localizer import one_hot, register_candidates, register_each, rel_pose_from_output
 from sbev.pipeline import drive_sbev_array
-from sbev.register import Registrar
+from sbev.register import KeyframeRefiner, Registrar
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig, read_segmenter_config
 from sbev.stereo import StereoConfig
 from sbev.topo import TopoConfig, TopoMap, build_topo_map
@@ -165,7 +165,7 @@ def _train_segmenter(
         images.append(cv2.resize(d.left_rgb(int(frames.index[i])), (w, h), interpolation=cv2.INTER_AREA))
         labels.append(cv2.resize(d.gt_class_ids(int(frames.index[i])), (w, h), interpolation=cv2.INTER_NEAREST))
     images, labels = np.stack(images), np.stack(labels)
-    net = SegNet(NUM_CLASSES, c.width).to(_DEVICE)
+    net = SegNet(NUM_CLASSES, c.width, c.input_norm).to(_DEVICE)
     opt = torch.optim.Adam(net.parameters(), lr=c.lr)
     rng = np.random.default_rng([conf.seed, 21])
     mean, std = np.array(SEG_MEAN, np.float32), np.array(SEG_STD, np.float32)
@@ -178,7 +178,7 @@ def _train_segmenter(
         order = rng.permutation(len(images))
         for start in range(0, len(order), c.batch_size):
             sel = order[start : start + c.batch_size]
-            batch = np.stack([photometric(images[j], rng) for j in sel])
+            batch = np.stack([photometric(images[j], rng, c.photometric) for j in sel])
             target = labels[sel].astype(np.int64)
             if rng.random() < 0.5:
                 batch, target = batch[:, :, ::-1], target[:, :, ::-1]
@@ -271,6 +271,21 @@ def _node_frame_averages(sbev, frames: Frames, nodes_map: np.ndarray, conf: MapB
         out[n] += np.eye(NUM_CLASSES, dtype=np.float32)[in_node]
         count[n] += 1
     return (out / np.maximum(count, 1)[:, None, None, None]).astype(np.float16)
+
+
+def _keyframes(frames: Frames, spacing_m: float) -> np.ndarray:
+    """Frame ids of the registration keyframes: training frames, in each drive's order, each at
+    least ``spacing_m`` from the last one kept (none when 0). Held-out frames never become one."""
+    if spacing_m <= 0:
+        return np.zeros(0, np.int64)
+    keep: list[int] = []
+    for d in np.unique(frames.drive):
+        last = None
+        for i in np.nonzero((frames.drive == d) & frames.train)[0]:
+            if last is None or np.hypot(*(frames.poses_map[i, :2] - frames.poses_map[last, :2])) >= spacing_m:
+                keep.append(int(i))
+                last = i
+    return np.array(keep, np.int64)
 
 
 def _train_autoencoder(
@@ -385,7 +400,7 @@ def _train_regressor(
 
 
 def _evaluate(
-    encoder, reg, index, row_to_node, sbev, frames: Frames, nodes_map, scale, average, conf: MapBuildConfig
+    encoder, reg, index, row_to_node, sbev, frames: Frames, nodes_map, scale, average, keyframes, conf: MapBuildConfig
 ) -> tuple[dict, dict[str, np.ndarray]]:
     """Held-out frames through retrieval and each fine pose: metrics, and the measurement
     covariance of each fine pose (of frames matched to their node: a wrong node is an outlier
@@ -420,6 +435,12 @@ def _evaluate(
             registrar, sbev[test], pred_node, rows_node, regress, conf.fine_pose.candidates
         )
         est = se2_compose(nodes_map[node], rel)
+        if len(keyframes):  # the localizer's second step
+            refiner = KeyframeRefiner(
+                sbev[keyframes], frames.poses_map[keyframes], conf.bev, SBEV_CLASSES.names, conf.fine_pose.keyframes
+            )
+            est = refiner.refine(sbev[test], est)
+            fine = refiner.refine_relative(sbev[test], nodes_map[true_node], fine)
         topo = TopoMap(nodes_map, TopoConfig(translation_m=conf.topo_translation_m, heading_deg=conf.topo_heading_deg))
         methods["register"] = (fine, topo.assign(est).node, est)
     metrics: dict = {"heldout_frames": int(len(test))}
@@ -484,6 +505,10 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
         t = time.perf_counter()
         average = _node_frame_averages(sbev, frames, nodes_map, conf)
         np.save(staging / "node_average.npy", average.argmax(axis=-1).astype(np.uint8), allow_pickle=False)
+        kf = _keyframes(frames, conf.fine_pose.keyframes.spacing_m)
+        if len(kf):
+            np.save(staging / "keyframes.npy", sbev[kf].astype(np.uint8), allow_pickle=False)
+            np.save(staging / "keyframe_poses.npy", frames.poses_map[kf].astype(np.float64), allow_pickle=False)
         ae = _train_autoencoder(sbev, frames, nodes_map, average, conf, progress)
         encoder = ae.encoder
         timings["autoencoder_s"] = time.perf_counter() - t
@@ -515,6 +540,7 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
             nodes_map,
             scale,
             average.argmax(axis=-1).astype(np.uint8),
+            kf,
             conf,
         )
         timings["evaluate_s"] = time.perf_counter() - t
@@ -550,6 +576,8 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
             "faiss_rows": int(index.ntotal),
             "faiss_row_to_node": "row_to_node.npy",
             "node_average": "node_average.npy",
+            "keyframes": "keyframes.npy" if len(kf) else None,
+            "keyframe_poses": "keyframe_poses.npy" if len(kf) else None,
             "encoder": {
                 "file": "encoder.onnx",
                 "inputs": [{"name": "sbev_onehot", "dtype": "float32", "shape": [-1, NUM_CLASSES, size, size]}],

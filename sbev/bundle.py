@@ -15,6 +15,7 @@ import os
 import shutil
 import tarfile
 import tempfile
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -78,6 +79,8 @@ class Manifest(BaseModel):
     faiss_rows: int = Field(gt=0)
     faiss_row_to_node: str  # .npy of int64, one node id per index row
     node_average: str | None = None  # .npy (nodes, S, S) uint8: each node's usual S-BEV, in its own frame
+    keyframes: str | None = None  # .npy (K, S, S) uint8: training frames' S-BEVs, a few metres apart
+    keyframe_poses: str | None = None  # .npy (K, 3) float64: their poses [x_m, y_m, theta_rad] in the map frame
     encoder: ModelSpec
     regressor: ModelSpec
     segmenter: ModelSpec | None = None
@@ -134,6 +137,15 @@ class Bundle:
     def node_average(self) -> np.ndarray | None:
         name = self.manifest.node_average
         return None if name is None else np.load(self.path(name), allow_pickle=False)
+
+    def keyframes(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rasters (K, S, S), poses_map (K, 3)) or None for a map made without them."""
+        m = self.manifest
+        if m.keyframes is None or m.keyframe_poses is None:
+            return None
+        return np.load(self.path(m.keyframes), allow_pickle=False), np.load(
+            self.path(m.keyframe_poses), allow_pickle=False
+        )
 
 
 def write_bundle(staging: Path, manifest: dict, out: Path) -> Path:
@@ -233,11 +245,16 @@ def load_bundle(path: Path | str, workdir: Path | None = None) -> Bundle:
     else:
         raise BundleError(f"{source}: no such bundle")
     try:
-        return _validate(root, source)
+        bundle = _validate(root, source)
     except BaseException:
         if root != source:
             shutil.rmtree(root, ignore_errors=True)
         raise
+    if root != source:
+        # the extraction lives as long as the Bundle (it reads some files lazily), then goes;
+        # a caller that renamed it away (the service's map store) keeps it
+        weakref.finalize(bundle, shutil.rmtree, root, True)
+    return bundle
 
 
 def _validate(root: Path, source: Path) -> Bundle:
@@ -297,6 +314,27 @@ def _validate(root: Path, source: Path) -> Bundle:
         size = m.bev_spec.size_px
         if avg.shape != (len(m.nodes), size, size) or avg.dtype != np.uint8 or avg.max(initial=0) >= len(m.class_names):
             raise BundleError(f"{m.node_average}: must be {len(m.nodes)}x{size}x{size} uint8 class ids")
+    if (m.keyframes is None) != (m.keyframe_poses is None):
+        raise BundleError(f"{source}: keyframes and keyframe_poses come together")
+    if m.keyframes is not None:
+        for name in (m.keyframes, m.keyframe_poses):
+            if name not in m.files:
+                raise BundleError(f"{source}: manifest names {name!r}, which is not in the bundle")
+        try:
+            kf = np.load(root / m.keyframes, allow_pickle=False)
+            kf_poses = np.load(root / m.keyframe_poses, allow_pickle=False)
+        except ValueError as exc:
+            raise BundleError(f"{m.keyframes}: not plain .npy arrays ({exc})") from None
+        size = m.bev_spec.size_px
+        if (
+            kf.ndim != 3
+            or kf.shape[1:] != (size, size)
+            or kf.dtype != np.uint8
+            or kf.max(initial=0) >= len(m.class_names)
+        ):
+            raise BundleError(f"{m.keyframes}: must be K x {size} x {size} uint8 class ids")
+        if kf_poses.shape != (len(kf), 3) or kf_poses.dtype.kind != "f" or not np.all(np.isfinite(kf_poses)):
+            raise BundleError(f"{m.keyframe_poses}: must be {len(kf)} x 3 finite poses")
     if [n.id for n in m.nodes] != list(range(len(m.nodes))):
         raise BundleError(f"{source}: node ids must be 0..{len(m.nodes) - 1} in order")
     for name, value in [("measurement_covariance", m.measurement_covariance)] + [

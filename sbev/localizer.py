@@ -20,7 +20,7 @@ import numpy as np
 from sbev.bundle import Bundle, BundleError
 from sbev.errors import BevError
 from sbev.geometry import se2_compose, se2_relative, wrap_angle
-from sbev.register import FinePoseConfig, Registrar
+from sbev.register import FinePoseConfig, KeyframeRefiner, Registrar
 from sbev.topo import TopoConfig, TopoMap
 
 
@@ -89,16 +89,21 @@ def nodes_in_prior(
 FINE_POSES: tuple[str, ...] = get_args(FinePoseConfig.model_fields["method"].annotation)
 
 
-def prior_window_m(node_theta_rad: np.ndarray, cov_map: np.ndarray, sigmas: float, margin_m: float = 1.0) -> np.ndarray:
-    """(M, 2) half-widths along each node's x and y that hold ``sigmas`` standard deviations of
-    position covariances ``cov_map`` (M, 3, 3) given in the map frame, plus ``margin_m``."""
+def prior_window(
+    node_theta_rad: np.ndarray,
+    cov_map: np.ndarray,
+    sigmas: float,
+    margin_m: float = 1.0,
+    margin_rad: float = float(np.deg2rad(1.0)),
+) -> np.ndarray:
+    """(M, 3) half-windows along each node's x and y (m) and in heading (rad) that hold ``sigmas``
+    standard deviations of covariances ``cov_map`` (M, 3, 3) given in the map frame, plus margins."""
     c, s = np.cos(node_theta_rad), np.sin(node_theta_rad)
     xx, yy, xy = cov_map[:, 0, 0], cov_map[:, 1, 1], cov_map[:, 0, 1]
     along = c * c * xx + 2 * c * s * xy + s * s * yy  # u' S u for the node's axes u = (c, s), (-s, c)
     across = s * s * xx - 2 * c * s * xy + c * c * yy
-    return (
-        np.stack([sigmas * np.sqrt(np.maximum(along, 0)), sigmas * np.sqrt(np.maximum(across, 0))], axis=1) + margin_m
-    )
+    spread = np.sqrt(np.maximum(np.stack([along, across, cov_map[:, 2, 2]], axis=1), 0.0))
+    return sigmas * spread + np.array([margin_m, margin_m, margin_rad])
 
 
 def register_each(registrar: Registrar, rasters: np.ndarray, nodes: np.ndarray, guesses_rel: np.ndarray) -> np.ndarray:
@@ -119,7 +124,7 @@ def register_candidates(
 ) -> tuple[np.ndarray, np.ndarray, list[float]]:
     """Per query: register against the chosen node and the next distinct retrieved nodes (up to
     ``n_candidates`` in all), each from the guess ``regress(nodes, query_ids)`` gives for that
-    node (and within ``windows(nodes, query_ids)`` (M, 2) half-windows in metres where given);
+    node (and within ``windows(nodes, query_ids)`` (M, 3) half-windows, m, m and rad, where given);
     keep the best coarse agreement and refine it. Returns the nodes, poses relative to them and
     the scores."""
     cands = [
@@ -165,11 +170,15 @@ class Localizer:
             )
         self.covariance_vehicle = np.asarray(cov, dtype=np.float64)
         self.registrar: Registrar | None = None
+        self.refiner: KeyframeRefiner | None = None
         if self.fine_pose == "register":
             references = bundle.node_average()
             if references is None:
                 raise BundleError(f"{bundle.source}: registration needs the map's node_average rasters")
             self.registrar = Registrar(references, self.spec, m.class_names, m.fine_pose.search)
+            keyframes = bundle.keyframes()
+            if keyframes is not None:  # maps made before keyframes stop at the node references
+                self.refiner = KeyframeRefiner(*keyframes, self.spec, m.class_names, m.fine_pose.keyframes)
         self.register_candidates = m.fine_pose.candidates
         self.topo = TopoMap(self.nodes_map, TopoConfig(**m.topo))
         opts = ort.SessionOptions()
@@ -237,7 +246,8 @@ class Localizer:
         registration, ``rasters`` (the S-BEVs the embeddings came from) are required, and the
         search starts from ``prior_map`` (N, 3), a tracker's predicted poses, where given, else
         from the regressor's pose; with ``prior_cov`` (N, 3, 3) too, it reaches ``prior_sigmas``
-        standard deviations (plus a metre) along each of the node's axes, at most the map's window."""
+        standard deviations (plus a metre, and a degree) along each of the node's axes and in
+        heading, at most the map's window."""
         k = max(self.k, vote_k)
         dist, rows = self.search(embeddings, k, allowed_nodes)
         rows_node = np.where(rows >= 0, self.row_to_node[np.maximum(rows, 0)], -1)
@@ -254,7 +264,7 @@ class Localizer:
                 guess = lambda n, q: se2_relative(self.nodes_map[n], prior[q])  # noqa: E731
                 if prior_cov is not None:
                     cov = np.asarray(prior_cov, np.float64).reshape(len(embeddings), 3, 3)
-                    window = lambda n, q: prior_window_m(self.nodes_map[n, 2], cov[q], prior_sigmas)  # noqa: E731
+                    window = lambda n, q: prior_window(self.nodes_map[n, 2], cov[q], prior_sigmas)  # noqa: E731
             else:
                 guess = lambda n, q: self.regress(n, embeddings[q])  # noqa: E731
             nodes, rel, scores = register_candidates(
@@ -263,6 +273,8 @@ class Localizer:
         else:
             rel = self.regress(nodes, embeddings)
         glob = se2_compose(self.nodes_map[nodes], rel)
+        if self.refiner is not None:
+            glob = self.refiner.refine(rasters, glob)
         matched = nodes  # the node whose rows (and reference) made the measurement: always among the rows
         if self.registrar is not None:  # the node the pose is at (it may lie in a neighbour's cell)
             nodes = self.topo.assign(glob).node
@@ -290,7 +302,10 @@ class Localizer:
             return rel
         if rasters is None:
             raise BevError("registration needs the S-BEV rasters")
-        return register_each(self.registrar, rasters, nodes, rel)
+        rel = register_each(self.registrar, rasters, nodes, rel)
+        if self.refiner is not None:
+            rel = self.refiner.refine_relative(rasters, self.nodes_map[nodes], rel)
+        return rel
 
     def localize_batch(
         self, rasters: np.ndarray, vote_k: int = 1, allowed_nodes: np.ndarray | None = None

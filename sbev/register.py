@@ -14,6 +14,7 @@ OpenCV and scipy.fft, no training; thread-safe (references are cached under a lo
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Literal
 
@@ -24,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sbev.bev import BevSpec
 from sbev.errors import BevError
+from sbev.geometry import angle_diff, se2_compose, se2_relative
 
 # class id -> group (0 = not scored). Classes a segmenter confuses in bad weather share a group;
 # few groups keep the FFTs few.
@@ -60,6 +62,22 @@ class RegisterConfig(BaseModel):
     mismatch_weight: float = Field(1.0, ge=0.0)
 
 
+class KeyframeConfig(BaseModel):
+    """Registration's second step: against the mapping frames nearest to the first step's pose,
+    each in its own frame. A node's average is seen from the node; a query metres away sees the
+    same things from elsewhere, and stereo's range errors do not cancel. A mapping frame seen from
+    nearly where the query stands does: the longitudinal error falls several times."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    spacing_m: float = Field(2.0, ge=0.0, description="the build keeps training frames this far apart (0: none)")
+    search: RegisterConfig = RegisterConfig(search_x_m=1.5, search_y_m=1.0, search_deg=1.5)
+    candidates: int = Field(2, ge=1, le=8, description="nearest keyframes registered against; best agreement wins")
+    max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
+    max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
+    cache_size: int = Field(64, ge=0, description="keyframe spectra kept (least recently used go)")
+
+
 class FinePoseConfig(BaseModel):
     """Which fine pose a map's measurements use: the paper's regressor, or registration seeded by it."""
 
@@ -70,6 +88,7 @@ class FinePoseConfig(BaseModel):
     candidates: int = Field(
         3, ge=1, le=16, description="distinct retrieved nodes registered against; best agreement wins"
     )
+    keyframes: KeyframeConfig = KeyframeConfig()
 
 
 @dataclass(frozen=True)
@@ -152,7 +171,14 @@ class Registrar:
 
     FINE_WINDOW = 2  # full-resolution cells searched around the coarse optimum
 
-    def __init__(self, references: np.ndarray, spec: BevSpec, class_names: tuple[str, ...], conf: RegisterConfig):
+    def __init__(
+        self,
+        references: np.ndarray,
+        spec: BevSpec,
+        class_names: tuple[str, ...],
+        conf: RegisterConfig,
+        cache_size: int | None = None,
+    ):
         if references.ndim != 3 or references.shape[1:] != (spec.size_px, spec.size_px):
             raise BevError(f"references must be (nodes, {spec.size_px}, {spec.size_px}), got {references.shape}")
         if spec.size_px % conf.coarse_factor:
@@ -161,7 +187,9 @@ class Registrar:
         self._lut = class_groups(class_names)
         self._table = np.eye(int(self._lut.max()) + 1, dtype=np.float32)[:, 1:]
         self._references = references
-        self._cache: dict[int, tuple[_Level, _Level | None]] = {}
+        # spectra per reference; bounded where references are many (keyframes), least recent out
+        self._cache: OrderedDict[int, tuple[_Level, _Level | None]] = OrderedDict()
+        self._cache_size = cache_size
         self._lock = threading.Lock()
         n, f = spec.size_px, conf.coarse_factor
         # correlation is circular: the pad must exceed the raster by the largest shift searched.
@@ -173,6 +201,8 @@ class Registrar:
     def _levels(self, node: int) -> tuple[_Level, _Level | None]:
         with self._lock:
             got = self._cache.get(node)
+            if got is not None:
+                self._cache.move_to_end(node)
         if got is None:
             g = self._lut[self._references[node]]
             w = self.conf.mismatch_weight
@@ -181,26 +211,28 @@ class Registrar:
             got = (coarse, fine)
             with self._lock:
                 self._cache[node] = got
+                while self._cache_size is not None and len(self._cache) > self._cache_size:
+                    self._cache.popitem(last=False)
         return got
 
     def register(
-        self, query: np.ndarray, node: int, guess_rel: np.ndarray, half_window_m: tuple[float, float] | None = None
+        self, query: np.ndarray, node: int, guess_rel: np.ndarray, half_window: tuple[float, ...] | None = None
     ) -> Registration:
         """The pose of the vehicle that saw ``query`` in ``node``'s frame, searched around ``guess_rel``."""
-        return self.register_best(query, [node], [guess_rel], None if half_window_m is None else [half_window_m])[1]
+        return self.register_best(query, [node], [guess_rel], None if half_window is None else [half_window])[1]
 
     def register_best(
         self,
         query: np.ndarray,
         nodes: list[int] | np.ndarray,
         guesses_rel: list[np.ndarray] | np.ndarray,
-        half_windows_m: list[tuple[float, float]] | np.ndarray | None = None,
+        half_windows: list[tuple[float, ...]] | np.ndarray | None = None,
     ) -> tuple[int, Registration]:
-        """Coarse registration against each node (from its guess; within its (x, y) half-window
-        when given, never wider than the config's), the fine pass against the best only: (index
-        of the best node, its registration)."""
+        """Coarse registration against each node (from its guess; within its half-window when
+        given: x m, y m and optionally heading rad, never wider than the config's), the fine pass
+        against the best only: (index of the best node, its registration)."""
         q_groups = self._lut[query]
-        windows = half_windows_m if half_windows_m is not None else [None] * len(nodes)
+        windows = half_windows if half_windows is not None else [None] * len(nodes)
         coarse = [
             self._coarse(q_groups, int(n), np.asarray(g, np.float64), w)
             for n, g, w in zip(nodes, guesses_rel, windows, strict=True)
@@ -214,7 +246,7 @@ class Registrar:
         return i, Registration(np.array([-r * m, -col * m, theta]), float(score))
 
     def _coarse(
-        self, q_groups: np.ndarray, node: int, guess: np.ndarray, half_m: tuple[float, float] | None = None
+        self, q_groups: np.ndarray, node: int, guess: np.ndarray, half: tuple[float, ...] | None = None
     ) -> tuple[float, float, float, float]:
         """(score in full-resolution cells, row and column shift in full cells, heading) of the
         best coarse alignment. The query is pre-shifted to the guess (whole coarse cells) and the
@@ -223,16 +255,16 @@ class Registrar:
         m, f = spec.m_per_px, c.coarse_factor
         level = self._levels(node)[0]
         pre = (int(round(-guess[0] / (m * f))), int(round(-guess[1] / (m * f))))
-        hx, hy = (
-            (c.search_x_m, c.search_y_m)
-            if half_m is None
-            else (min(half_m[0], c.search_x_m), min(half_m[1], c.search_y_m))
-        )
+        hx, hy, h_deg = c.search_x_m, c.search_y_m, c.search_deg
+        if half is not None:
+            hx, hy = min(half[0], hx), min(half[1], hy)
+            if len(half) > 2:
+                h_deg = min(float(np.rad2deg(half[2])), h_deg)
         half_r = min(int(np.ceil(hx / (m * f))), self._reach_c - 1)
         half_c = min(int(np.ceil(hy / (m * f))), self._reach_c - 1)
         rows, cols = np.arange(-half_r, half_r + 1), np.arange(-half_c, half_c + 1)
         best = (float("-inf"), 0.0, 0.0, float(guess[2]), 0)
-        steps = int(round(c.search_deg / c.coarse_step_deg))
+        steps = int(round(h_deg / c.coarse_step_deg))
         thetas = float(guess[2]) + np.deg2rad(c.coarse_step_deg) * np.arange(-steps, steps + 1)
         scores = []
         for k, theta in enumerate(thetas):
@@ -265,3 +297,45 @@ class Registrar:
         if i == 1:
             theta += _vertex(*scores) * np.deg2rad(step)
         return score, r, col, theta
+
+
+class KeyframeRefiner:
+    """The second registration step (``KeyframeConfig``) over a map's keyframes."""
+
+    def __init__(
+        self,
+        rasters: np.ndarray,
+        poses_map: np.ndarray,
+        spec: BevSpec,
+        class_names: tuple[str, ...],
+        conf: KeyframeConfig,
+    ):
+        if len(rasters) != len(poses_map) or poses_map.shape[1:] != (3,):
+            raise BevError(f"keyframes: {len(rasters)} rasters but poses of shape {poses_map.shape}")
+        self.poses_map = np.asarray(poses_map, np.float64)
+        self.conf = conf
+        self._registrar = Registrar(rasters, spec, class_names, conf.search, cache_size=conf.cache_size)
+
+    def near(self, pose_map: np.ndarray) -> np.ndarray:
+        """Ids of the candidate keyframes for a vehicle at ``pose_map``, nearest first."""
+        c = self.conf
+        dist = np.hypot(*(self.poses_map[:, :2] - pose_map[:2]).T)
+        turn = np.abs(angle_diff(self.poses_map[:, 2], pose_map[2]))
+        ok = np.nonzero((dist <= c.max_distance_m) & (turn <= np.deg2rad(c.max_heading_deg)))[0]
+        return ok[np.argsort(dist[ok])[: c.candidates]]
+
+    def refine(self, rasters: np.ndarray, poses_map: np.ndarray) -> np.ndarray:
+        """Poses (N, 3) in the map frame, each registered against its nearest keyframes from
+        ``poses_map`` (N, 3); where none is near, the pose given."""
+        out = np.array(poses_map, np.float64, copy=True)
+        for i, (raster, pose) in enumerate(zip(rasters, out, strict=True)):
+            ids = self.near(pose)
+            if len(ids):
+                kf = self.poses_map[ids]
+                j, r = self._registrar.register_best(raster, ids, se2_relative(kf, pose[None]))
+                out[i] = se2_compose(kf[j], r.pose_rel)
+        return out
+
+    def refine_relative(self, rasters: np.ndarray, nodes_map: np.ndarray, rel: np.ndarray) -> np.ndarray:
+        """As ``refine``, for poses ``rel`` (N, 3) given relative to nodes at ``nodes_map`` (N, 3)."""
+        return se2_relative(nodes_map, self.refine(rasters, se2_compose(nodes_map, rel)))

@@ -33,6 +33,17 @@ def bundle_path(tiny_bundle):
     return tiny_bundle
 
 
+def test_an_archive_is_extracted_for_as_long_as_its_bundle_lives(bundle_path):
+    import gc
+
+    bundle = load_bundle(bundle_path)
+    root = bundle.root
+    assert bundle_path.is_file() and root != bundle_path and (root / "manifest.json").is_file()
+    del bundle
+    gc.collect()
+    assert not root.exists()
+
+
 def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
     bundle = load_bundle(bundle_path)
     m = bundle.manifest
@@ -49,6 +60,12 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
     test = np.nonzero(~frames.train)[0]
     truth = se2_relative(bundle.nodes_map[frames.node[test]], d.poses_map[test])
     assert m.fine_pose.method == "register" and "register" in m.fine_pose_covariance
+    kf_rasters, kf_poses = bundle.keyframes()
+    train_poses = frames.poses_map[frames.train]
+    # training frames only, metres apart: a held-out frame is never its own reference
+    assert len(kf_rasters) == len(kf_poses) > 5
+    assert all(np.min(np.abs(train_poses - p).sum(axis=1)) < 1e-9 for p in kf_poses)
+    assert np.min(np.hypot(*np.diff(kf_poses[:, :2], axis=0).T)) >= m.fine_pose.keyframes.spacing_m - 1e-9
     for method, suffix in (("regressor", ""), ("register", "_register")):
         loc = Localizer(bundle, fine_pose=method)
         meas = loc.localize_batch(sbev[test])
@@ -64,6 +81,7 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
         glob = np.array([x.pose_map for x in meas])
         assert np.median(np.linalg.norm(glob[:, :2] - d.poses_map[test, :2], axis=1)) < 3.0
         if method == "register":
+            assert loc.refiner is not None  # the second step, against keyframes
             assert all(x.score is not None for x in meas)
             assert mae_x < m.metrics["mae_x_m"]  # registration refines the regressor's guess
         assert all(np.isfinite(x.distance) for x in meas)  # JSON answers carry it: never NaN
@@ -189,6 +207,12 @@ def test_loading_refuses_what_does_not_match(bundle_path, tmp_path):
         "register-references",
         lambda r: rewrite_manifest(r, node_average=None),
         "needs node_average",
+    )
+    case("keyframes-alone", lambda r: rewrite_manifest(r, keyframe_poses=None), "come together")
+    case(
+        "keyframe-poses",
+        lambda r: (np.save(r / "keyframe_poses.npy", np.zeros((1, 3))), refresh_sha(r, "keyframe_poses.npy")),
+        "finite poses",
     )
     case(
         "register-bad-covariance",

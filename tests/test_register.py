@@ -7,9 +7,10 @@ import pytest
 from models.augment import warp_sbev
 from sbev.bev import BevSpec
 from sbev.errors import BevError
+from sbev.geometry import angle_diff, se2_compose, se2_relative
 from sbev.labels import SBEV_CLASSES
-from sbev.localizer import prior_window_m
-from sbev.register import RegisterConfig, Registrar
+from sbev.localizer import prior_window
+from sbev.register import KeyframeConfig, KeyframeRefiner, RegisterConfig, Registrar
 
 SPEC = BevSpec(size_px=128, m_per_px=0.25)
 NAMES = SBEV_CLASSES.names
@@ -79,14 +80,61 @@ def test_bad_shapes_are_refused():
 
 
 def test_prior_window_is_the_prediction_sigmas_along_the_node_axes():
-    cov = np.diag([4.0, 1.0, 0.01])[None]  # 2 m sigma along map x, 1 m along map y
-    assert np.allclose(prior_window_m(np.array([0.0]), cov, 3.0), [[7.0, 4.0]])
-    assert np.allclose(prior_window_m(np.array([np.pi / 2]), cov, 3.0), [[4.0, 7.0]])  # node facing map y
+    cov = np.diag([4.0, 1.0, np.deg2rad(0.5) ** 2])[None]  # 2 m sigma along map x, 1 m along map y
+    one_deg = np.deg2rad(1.0)
+    assert np.allclose(prior_window(np.array([0.0]), cov, 3.0), [[7.0, 4.0, 2.5 * one_deg]])
+    assert np.allclose(prior_window(np.array([np.pi / 2]), cov, 3.0), [[4.0, 7.0, 2.5 * one_deg]])  # facing map y
+
+
+def test_a_heading_window_keeps_the_search_near_the_guessed_heading():
+    ref = street(7)
+    reg = Registrar(ref[None], SPEC, NAMES, RegisterConfig())
+    rel = np.array([1.0, 0.2, np.deg2rad(3.0)])
+    free = reg.register(seen_from(ref, rel), 0, np.zeros(3))
+    assert abs(np.rad2deg(free.pose_rel[2]) - 3.0) < 0.5
+    held = reg.register(seen_from(ref, rel), 0, np.zeros(3), half_window=(5.0, 2.0, np.deg2rad(1.0)))
+    assert abs(np.rad2deg(held.pose_rel[2])) <= 1.0 + 0.5 + 0.25  # window, the fine step, its parabola
 
 
 def test_a_narrow_window_keeps_an_ambiguous_street_to_the_plausible_shift():
     ref = street(6)
     reg = Registrar(ref[None], SPEC, NAMES, RegisterConfig())
     rel = np.array([3.0, 0.4, 0.0])
-    out = reg.register(seen_from(ref, rel), 0, rel + np.array([0.8, 0.0, 0.0]), half_window_m=(1.5, 1.0))
+    out = reg.register(seen_from(ref, rel), 0, rel + np.array([0.8, 0.0, 0.0]), half_window=(1.5, 1.0))
     assert np.abs(out.pose_rel[:2] - rel[:2]).max() < 0.3
+
+
+def test_keyframe_refinement_recovers_the_pose_from_a_metre_off():
+    ref = street(8)
+    # two keyframes: the street seen from (0, 0, 0) and from 2 m further on, both in the map frame
+    poses = np.array([[10.0, 5.0, 0.3], [10.0 + 2 * np.cos(0.3), 5.0 + 2 * np.sin(0.3), 0.3]])
+    rasters = np.stack([ref, seen_from(ref, np.array([2.0, 0.0, 0.0]))])
+    refiner = KeyframeRefiner(rasters, poses, SPEC, NAMES, KeyframeConfig())
+    truth_rel = np.array([2.6, 0.3, np.deg2rad(0.8)])  # seen from keyframe 0's frame
+    truth = se2_compose(poses[0], truth_rel)
+    query = seen_from(ref, truth_rel)
+    start = se2_compose(truth, np.array([0.9, -0.5, np.deg2rad(-0.7)]))
+    assert list(refiner.near(start)) == [1, 0]  # nearest first
+    got = refiner.refine(query[None], start[None])[0]
+    assert np.hypot(*(got[:2] - truth[:2])) < 0.3 and abs(np.rad2deg(angle_diff(got[2], truth[2]))) < 0.5
+    rel = refiner.refine_relative(query[None], poses[:1], se2_relative(poses[0], start)[None])[0]
+    assert np.allclose(se2_compose(poses[0], rel), got)
+
+
+def test_keyframes_far_away_or_facing_back_leave_the_pose_alone():
+    ref = street(9)
+    poses = np.array([[0.0, 0.0, 0.0], [30.0, 0.0, 0.0], [3.0, 0.0, np.pi]])
+    refiner = KeyframeRefiner(np.stack([ref] * 3), poses, SPEC, NAMES, KeyframeConfig())
+    far = np.array([[15.0, 0.0, 0.0]])
+    assert np.array_equal(refiner.refine(ref[None], far), far)
+    assert list(refiner.near(np.array([3.0, 0.0, 0.0]))) == [0]  # the one facing back is no candidate
+    with pytest.raises(BevError, match="keyframes"):
+        KeyframeRefiner(np.stack([ref] * 2), poses, SPEC, NAMES, KeyframeConfig())
+
+
+def test_the_reference_cache_is_bounded():
+    refs = np.stack([street(s) for s in range(4)])
+    reg = Registrar(refs, SPEC, NAMES, RegisterConfig(), cache_size=2)
+    for n in range(4):
+        reg.register(refs[n], n, np.zeros(3))
+    assert list(reg._cache) == [2, 3]
