@@ -147,8 +147,11 @@ def _export(model: nn.Module, example: torch.Tensor, path: Path, in_name: str, o
         want = model(example).numpy()
     got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {in_name: example.numpy()})[0]
     diff = float(np.max(np.abs(got - want)))
-    if diff > PARITY_TOL:
-        raise BuildError(f"{path.name}: onnxruntime differs from torch by {diff:.2e} (limit {PARITY_TOL:g})")
+    # relative to the output's size: the segmenter's logits run to tens, and its input norm's
+    # float32 sums round differently in the two runtimes
+    limit = PARITY_TOL * max(1.0, float(np.max(np.abs(want))))
+    if diff > limit:
+        raise BuildError(f"{path.name}: onnxruntime differs from torch by {diff:.2e} (limit {limit:.2g})")
     return diff
 
 

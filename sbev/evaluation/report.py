@@ -115,7 +115,14 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
         + (
             f" (registration against the node references of the {bundle.manifest.fine_pose.candidates} nearest "
             "retrieved nodes, seeded by the filter's prediction while retrieval is gated and by the regressor "
-            "otherwise; the measurement's node is the node nearest to the registered pose)."
+            "otherwise"
+            + (
+                f", then against the {bundle.manifest.fine_pose.keyframes.candidates} nearest keyframes "
+                f"({bundle.manifest.fine_pose.keyframes.spacing_m:g} m apart)"
+                if bundle.manifest.keyframes
+                else ""
+            )
+            + "; the measurement's node is the node nearest to the registered pose)."
             if bundle.manifest.fine_pose.method == "register"
             else " (the paper's regressor)."
         ),
