@@ -13,6 +13,16 @@ import numpy as np
 from sbev.errors import SbevError
 
 
+def _umask() -> int:
+    mask = os.umask(0)  # the only way to read it; at import, before any thread could race us
+    os.umask(mask)
+    return mask
+
+
+# mkstemp makes 0600 files; a written result gets the mode a plain open() would give it
+_FILE_MODE = 0o666 & ~_umask()
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -20,6 +30,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
