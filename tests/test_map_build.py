@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import re
 import shutil
 import tarfile
 
@@ -285,6 +286,7 @@ def test_external_data_and_unsafe_archives_are_refused(bundle_path, tmp_path):
 def test_inspect_and_segeval_commands(bundle_path, drive, tmp_path):
     r = sbev("map", "inspect", bundle_path, "--png", tmp_path / "map.png")
     assert "valid" in r.stdout and "nodes" in r.stdout and (tmp_path / "map.png").stat().st_size > 10000
+    assert re.search(r"fine pose: register, \d+ keyframes", r.stdout) and "held-out node_accuracy" in r.stdout
     fog = simulate(
         SimConfig(route="kitti00", seed=7, vehicle="V1", weather="fog", frames=20), tmp_path / "fog", progress=False
     )

@@ -61,10 +61,18 @@ def run_inspect(path: Path, png: Path | None) -> None:
         f"  segmenter: {'ONNX' if m.segmenter else 'none (ground-truth labels)'}; "
         f"preset {m.training.get('preset')}, ablation {m.training.get('ablation')}"
     )
+    method = m.fine_pose.method
+    keyframes = bundle.keyframes()
+    print(
+        f"  fine pose: {method}"
+        + (f", {len(keyframes[0])} keyframes" if method == "register" and keyframes is not None else "")
+    )
+    suffix = "" if method == "regressor" else f"_{method}"
     for key in ("node_accuracy", "mae_x_m", "mae_y_m", "mae_theta_deg", "raw_mae_long_m", "raw_mae_lat_m"):
-        if key in m.metrics:
-            print(f"  held-out {key}: {m.metrics[key]:.4g}")
-    print(f"  measurement sigma (long, lat, theta): {np.sqrt(np.diag(m.measurement_covariance)).round(4).tolist()}")
+        if key + suffix in m.metrics:
+            print(f"  held-out {key}: {m.metrics[key + suffix]:.4g}")
+    cov = m.measurement_covariance if method == "regressor" else m.fine_pose_covariance[method]
+    print(f"  measurement sigma (long, lat, theta): {np.sqrt(np.diag(cov)).round(4).tolist()}")
     out = png or Path(str(path).removesuffix(".tar.gz").removesuffix("/") + ".png")
     plot_bundle(out, bundle)
     print(f"  map drawn to {out}")
