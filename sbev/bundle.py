@@ -95,6 +95,10 @@ class Manifest(BaseModel):
     timings_s: dict[str, float] = {}
     files: dict[str, str]  # name -> sha256
 
+    def covariance(self, fine_pose: str) -> tuple[tuple[float, float, float], ...] | None:
+        """The measurement covariance (vehicle frame) of a fine pose, None where the map has none."""
+        return self.measurement_covariance if fine_pose == "regressor" else self.fine_pose_covariance.get(fine_pose)
+
 
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
@@ -257,6 +261,25 @@ def load_bundle(path: Path | str, workdir: Path | None = None) -> Bundle:
     return bundle
 
 
+def _plain_npy(root: Path, source: Path, m: Manifest, name: str) -> np.ndarray:
+    if name not in m.files:
+        raise BundleError(f"{source}: manifest names {name!r}, which is not in the bundle")
+    try:
+        return np.load(root / name, allow_pickle=False)
+    except ValueError as exc:
+        raise BundleError(f"{name}: not a plain .npy array ({exc})") from None
+
+
+def _class_rasters(root: Path, source: Path, m: Manifest, name: str, count: int | None) -> np.ndarray:
+    """A named (count or any, S, S) uint8 array of the map's class ids, checked."""
+    arr = _plain_npy(root, source, m, name)
+    size = m.bev_spec.size_px
+    shape_ok = arr.ndim == 3 and arr.shape[1:] == (size, size) and (count is None or len(arr) == count)
+    if not shape_ok or arr.dtype != np.uint8 or arr.max(initial=0) >= len(m.class_names):
+        raise BundleError(f"{name}: must be {count if count is not None else 'K'}x{size}x{size} uint8 class ids")
+    return arr
+
+
 def _validate(root: Path, source: Path) -> Bundle:
     mpath = root / "manifest.json"
     if not mpath.is_file():
@@ -305,34 +328,12 @@ def _validate(root: Path, source: Path) -> Bundle:
     if rows.shape != (m.faiss_rows,) or rows.dtype.kind not in "iu" or rows.min() < 0 or rows.max() >= len(m.nodes):
         raise BundleError(f"{m.faiss_row_to_node}: must hold {m.faiss_rows} node ids in 0..{len(m.nodes) - 1}")
     if m.node_average is not None:
-        if m.node_average not in m.files:
-            raise BundleError(f"{source}: manifest names {m.node_average!r}, which is not in the bundle")
-        try:
-            avg = np.load(root / m.node_average, allow_pickle=False)
-        except ValueError as exc:
-            raise BundleError(f"{m.node_average}: not a plain .npy array ({exc})") from None
-        size = m.bev_spec.size_px
-        if avg.shape != (len(m.nodes), size, size) or avg.dtype != np.uint8 or avg.max(initial=0) >= len(m.class_names):
-            raise BundleError(f"{m.node_average}: must be {len(m.nodes)}x{size}x{size} uint8 class ids")
+        _class_rasters(root, source, m, m.node_average, len(m.nodes))
     if (m.keyframes is None) != (m.keyframe_poses is None):
         raise BundleError(f"{source}: keyframes and keyframe_poses come together")
     if m.keyframes is not None:
-        for name in (m.keyframes, m.keyframe_poses):
-            if name not in m.files:
-                raise BundleError(f"{source}: manifest names {name!r}, which is not in the bundle")
-        try:
-            kf = np.load(root / m.keyframes, allow_pickle=False)
-            kf_poses = np.load(root / m.keyframe_poses, allow_pickle=False)
-        except ValueError as exc:
-            raise BundleError(f"{m.keyframes}: not plain .npy arrays ({exc})") from None
-        size = m.bev_spec.size_px
-        if (
-            kf.ndim != 3
-            or kf.shape[1:] != (size, size)
-            or kf.dtype != np.uint8
-            or kf.max(initial=0) >= len(m.class_names)
-        ):
-            raise BundleError(f"{m.keyframes}: must be K x {size} x {size} uint8 class ids")
+        kf = _class_rasters(root, source, m, m.keyframes, None)
+        kf_poses = _plain_npy(root, source, m, m.keyframe_poses)
         if kf_poses.shape != (len(kf), 3) or kf_poses.dtype.kind != "f" or not np.all(np.isfinite(kf_poses)):
             raise BundleError(f"{m.keyframe_poses}: must be {len(kf)} x 3 finite poses")
     if [n.id for n in m.nodes] != list(range(len(m.nodes))):

@@ -163,7 +163,7 @@ class Localizer:
         if self.fine_pose not in FINE_POSES:
             raise BevError(f"fine pose {self.fine_pose!r}: known are {', '.join(FINE_POSES)}")
         # (long, lat, theta) noise of a measurement whose node is right; wrong nodes are the gate's job
-        cov = m.measurement_covariance if self.fine_pose == "regressor" else m.fine_pose_covariance.get(self.fine_pose)
+        cov = m.covariance(self.fine_pose)
         if cov is None:
             raise BundleError(
                 f"{bundle.source}: the map has no measurement covariance for fine pose {self.fine_pose!r}"

@@ -71,8 +71,7 @@ def run_inspect(path: Path, png: Path | None) -> None:
     for key in ("node_accuracy", "mae_x_m", "mae_y_m", "mae_theta_deg", "raw_mae_long_m", "raw_mae_lat_m"):
         if key + suffix in m.metrics:
             print(f"  held-out {key}: {m.metrics[key + suffix]:.4g}")
-    cov = m.measurement_covariance if method == "regressor" else m.fine_pose_covariance[method]
-    print(f"  measurement sigma (long, lat, theta): {np.sqrt(np.diag(cov)).round(4).tolist()}")
+    print(f"  measurement sigma (long, lat, theta): {np.sqrt(np.diag(m.covariance(method))).round(4).tolist()}")
     out = png or Path(str(path).removesuffix(".tar.gz").removesuffix("/") + ".png")
     plot_bundle(out, bundle)
     print(f"  map drawn to {out}")
