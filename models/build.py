@@ -30,7 +30,15 @@ from sbev.datasets.drive import Drive
 from sbev.errors import ConfigError, DatasetError, SbevError
 from sbev.geometry import angle_diff, se2_compose, se2_inverse, se2_relative
 from sbev.labels import SBEV_CLASSES
-from sbev.localizer import one_hot, register_candidates, register_each, rel_pose_from_output
+from sbev.localizer import (
+    fine_by_keyframes,
+    keyframes_by_node,
+    one_hot,
+    register_candidates,
+    register_each,
+    rel_pose_from_output,
+    relocalize_after_node_step,
+)
 from sbev.pipeline import drive_sbev_array
 from sbev.register import KeyframeRefiner, Registrar
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig, read_segmenter_config
@@ -52,6 +60,11 @@ def _t(array: np.ndarray) -> torch.Tensor:
 
 class BuildError(SbevError):
     """Input that cannot make a map, found before any training."""
+
+
+# Raised whenever this module's code changes what a bundle holds for the same config (its
+# held-out metrics, its covariance): cached bundles made by older code are then not reused.
+BUILD_REVISION = 2
 
 
 @dataclass
@@ -438,13 +451,21 @@ def _evaluate(
             registrar, sbev[test], pred_node, rows_node, regress, conf.fine_pose.candidates
         )
         est = se2_compose(nodes_map[node], rel)
-        if len(keyframes):  # the localizer's second step
-            refiner = KeyframeRefiner(
-                sbev[keyframes], frames.poses_map[keyframes], conf.bev, SBEV_CLASSES.names, conf.fine_pose.keyframes
-            )
-            est = refiner.refine(sbev[test], est)
-            fine = refiner.refine_relative(sbev[test], nodes_map[true_node], fine)
         topo = TopoMap(nodes_map, TopoConfig(translation_m=conf.topo_translation_m, heading_deg=conf.topo_heading_deg))
+        if len(keyframes):  # the localizer's second step, as it runs without a prior
+            kf_poses = frames.poses_map[keyframes]
+            refiner = KeyframeRefiner(
+                sbev[keyframes],
+                kf_poses,
+                conf.bev,
+                SBEV_CLASSES.names,
+                conf.fine_pose.keyframes,
+                relocalize_deg=conf.fine_pose.search.search_deg,
+            )
+            by_node = keyframes_by_node(topo, kf_poses)
+            kf_est, kf_scores = relocalize_after_node_step(refiner, topo, by_node, sbev[test], est)
+            est = np.where(np.isfinite(kf_scores)[:, None], kf_est, est)
+            fine = fine_by_keyframes(refiner, by_node, sbev[test], nodes_map, true_node, fine)
         methods["register"] = (fine, topo.assign(est).node, est)
     metrics: dict = {"heldout_frames": int(len(test))}
     covariances = {}

@@ -146,6 +146,43 @@ def register_candidates(
     return best_node, best_rel, best_score
 
 
+def keyframes_by_node(topo: TopoMap, keyframe_poses_map: np.ndarray) -> list[np.ndarray]:
+    """Keyframe ids per node (each keyframe belongs to the node its pose is assigned to)."""
+    node = topo.assign(keyframe_poses_map).node if len(keyframe_poses_map) else np.zeros(0, np.int64)
+    return [np.nonzero(node == n)[0] for n in range(len(topo.nodes_map))]
+
+
+def relocalize_after_node_step(
+    refiner: KeyframeRefiner, topo: TopoMap, by_node: list[np.ndarray], rasters: np.ndarray, poses_map: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The keyframe step without a prior: each raster against every keyframe of the node its
+    node-step pose ``poses_map`` (N, 3) lies in, and those nearest that pose. Poses (N, 3) in the
+    map frame and scores (N,), NaN where there were no keyframes to try."""
+    out, scores = np.full((len(rasters), 3), np.nan), np.full(len(rasters), np.nan)
+    at = topo.assign(poses_map).node
+    for i in range(len(rasters)):
+        out[i], scores[i] = refiner.relocalize(rasters[i], np.union1d(by_node[at[i]], refiner.near(poses_map[i])))
+    return out, scores
+
+
+def fine_by_keyframes(
+    refiner: KeyframeRefiner,
+    by_node: list[np.ndarray],
+    rasters: np.ndarray,
+    nodes_map: np.ndarray,
+    nodes: np.ndarray,
+    fallback_rel: np.ndarray,
+) -> np.ndarray:
+    """Table II with keyframes: each raster relocalized over its given node's keyframes, relative
+    to that node (N, 3); ``fallback_rel`` where the node has none."""
+    rel = np.array(fallback_rel, np.float64, copy=True)
+    for i, n in enumerate(nodes):
+        pose, score = refiner.relocalize(rasters[i], by_node[int(n)])
+        if np.isfinite(score):
+            rel[i] = se2_relative(nodes_map[int(n)], pose)
+    return rel
+
+
 class Localizer:
     def __init__(self, bundle: Bundle, intra_op_threads: int = 1, k: int = 5, fine_pose: str | None = None):
         import faiss
@@ -171,16 +208,25 @@ class Localizer:
         self.covariance_vehicle = np.asarray(cov, dtype=np.float64)
         self.registrar: Registrar | None = None
         self.refiner: KeyframeRefiner | None = None
+        keyframes = None
         if self.fine_pose == "register":
             references = bundle.node_average()
             if references is None:
                 raise BundleError(f"{bundle.source}: registration needs the map's node_average rasters")
             self.registrar = Registrar(references, self.spec, m.class_names, m.fine_pose.search)
             keyframes = bundle.keyframes()
-            if keyframes is not None:  # maps made before keyframes stop at the node references
-                self.refiner = KeyframeRefiner(*keyframes, self.spec, m.class_names, m.fine_pose.keyframes)
         self.register_candidates = m.fine_pose.candidates
         self.topo = TopoMap(self.nodes_map, TopoConfig(**m.topo))
+        self._keyframes_of_node: list[np.ndarray] = []
+        if self.registrar is not None and keyframes is not None:  # maps made before keyframes stop at the nodes
+            self.refiner = KeyframeRefiner(
+                *keyframes,
+                self.spec,
+                m.class_names,
+                m.fine_pose.keyframes,
+                relocalize_deg=m.fine_pose.search.search_deg,
+            )
+            self._keyframes_of_node = keyframes_by_node(self.topo, keyframes[1])
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = intra_op_threads
         opts.inter_op_num_threads = 1
@@ -241,71 +287,115 @@ class Localizer:
         prior_map: np.ndarray | None = None,
         prior_cov: np.ndarray | None = None,
         prior_sigmas: float = 3.0,
+        direct: bool = False,
     ) -> list[Measurement]:
         """Embeddings -> node (nearest row, or a k-NN vote over ``vote_k`` rows) -> pose. With
         registration, ``rasters`` (the S-BEVs the embeddings came from) are required, and the
         search starts from ``prior_map`` (N, 3), a tracker's predicted poses, where given, else
         from the regressor's pose; with ``prior_cov`` (N, 3, 3) too, it reaches ``prior_sigmas``
         standard deviations (plus a metre, and a degree) along each of the node's axes and in
-        heading, at most the map's window."""
+        heading, at most the map's window. ``direct`` (with a prior, on a map with keyframes):
+        the prior is trusted to be near, so the node references are skipped and each S-BEV is
+        registered straight against the keyframes near its prior (where none is near, the node
+        step runs as usual)."""
         k = max(self.k, vote_k)
         dist, rows = self.search(embeddings, k, allowed_nodes)
         rows_node = np.where(rows >= 0, self.row_to_node[np.maximum(rows, 0)], -1)
         nodes = vote_nodes(rows_node[:, :vote_k]) if vote_k > 1 else rows_node[:, 0]
         if np.any(nodes < 0):
             raise BevError("no map rows to search (empty prior region)")
-        scores: list[float | None] = [None] * len(nodes)
-        if self.registrar is not None:
-            if rasters is None or len(rasters) != len(embeddings):
-                raise BevError("registration needs the S-BEV rasters with their embeddings")
-            window = None
-            if prior_map is not None:
-                prior = np.asarray(prior_map, np.float64).reshape(len(embeddings), 3)
-                guess = lambda n, q: se2_relative(self.nodes_map[n], prior[q])  # noqa: E731
-                if prior_cov is not None:
-                    cov = np.asarray(prior_cov, np.float64).reshape(len(embeddings), 3, 3)
-                    window = lambda n, q: prior_window(self.nodes_map[n, 2], cov[q], prior_sigmas)  # noqa: E731
-            else:
-                guess = lambda n, q: self.regress(n, embeddings[q])  # noqa: E731
-            nodes, rel, scores = register_candidates(
-                self.registrar, rasters, nodes, rows_node, guess, self.register_candidates, window
-            )
+        n = len(embeddings)
+        scores = np.full(n, np.nan)
+        matched = nodes.copy()  # the node whose rows (and reference) made the measurement: always among the rows
+        if self.registrar is None:
+            glob = se2_compose(self.nodes_map[nodes], self.regress(nodes, embeddings))
         else:
-            rel = self.regress(nodes, embeddings)
-        glob = se2_compose(self.nodes_map[nodes], rel)
-        if self.refiner is not None:
-            glob = self.refiner.refine(rasters, glob)
-        matched = nodes  # the node whose rows (and reference) made the measurement: always among the rows
-        if self.registrar is not None:  # the node the pose is at (it may lie in a neighbour's cell)
-            nodes = self.topo.assign(glob).node
+            if rasters is None or len(rasters) != n:
+                raise BevError("registration needs the S-BEV rasters with their embeddings")
+            prior = None if prior_map is None else np.asarray(prior_map, np.float64).reshape(n, 3)
+            cov = None if prior_cov is None else np.asarray(prior_cov, np.float64).reshape(n, 3, 3)
+            glob = np.full((n, 3), np.nan)
+            if direct and prior is not None and self.refiner is not None:
+                windows = None if cov is None else prior_window(prior[:, 2], cov, prior_sigmas)
+                glob, scores = self.refiner.register(rasters, prior, windows)
+            todo = np.nonzero(~np.isfinite(scores))[0]
+            if len(todo):
+                glob[todo], matched[todo], scores[todo] = self._register_nodes(
+                    embeddings[todo],
+                    rasters[todo],
+                    nodes[todo],
+                    rows_node[todo],
+                    None if prior is None else prior[todo],
+                    None if cov is None else cov[todo],
+                    prior_sigmas,
+                )
+            nodes = self.topo.assign(glob).node  # the node the pose is at (it may lie in a neighbour's cell)
         out = []
-        for i in range(len(embeddings)):
+        for i in range(n):
             own = rows_node[i] == matched[i]
             out.append(
                 Measurement(
                     int(nodes[i]),
-                    rel[i] if self.registrar is None else se2_relative(self.nodes_map[nodes[i]], glob[i]),
+                    se2_relative(self.nodes_map[nodes[i]], glob[i]),
                     glob[i],
-                    float(dist[i][own][0]),
+                    float(dist[i][own][0]) if own.any() else float("nan"),
                     tuple((int(n), float(d)) for n, d in zip(rows_node[i], dist[i], strict=True) if n >= 0),
-                    scores[i],
+                    None if self.registrar is None else float(scores[i]),
                 )
             )
         return out
 
+    def _register_nodes(
+        self,
+        embeddings: np.ndarray,
+        rasters: np.ndarray,
+        nodes: np.ndarray,
+        rows_node: np.ndarray,
+        prior: np.ndarray | None,
+        cov: np.ndarray | None,
+        prior_sigmas: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Registration's first step (node references, from the prior or the regressor) and its
+        second (keyframes): poses (N, 3) in the map frame, the nodes registered against, scores."""
+        window = None
+        if prior is not None:
+            guess = lambda n, q: se2_relative(self.nodes_map[n], prior[q])  # noqa: E731
+            if cov is not None:
+                window = lambda n, q: prior_window(self.nodes_map[n, 2], cov[q], prior_sigmas)  # noqa: E731
+        else:
+            guess = lambda n, q: self.regress(n, embeddings[q])  # noqa: E731
+        nodes, rel, scores = register_candidates(
+            self.registrar, rasters, nodes, rows_node, guess, self.register_candidates, window
+        )
+        glob = se2_compose(self.nodes_map[nodes], rel)
+        scores = np.asarray(scores, np.float64)
+        if self.refiner is None:
+            return glob, nodes, scores
+        if prior is None:  # nothing to trust but the node step's node: relocalize over its keyframes
+            kf_glob, kf_scores = relocalize_after_node_step(
+                self.refiner, self.topo, self._keyframes_of_node, rasters, glob
+            )
+        else:
+            kf_glob, kf_scores = self.refiner.register(rasters, glob)
+        found = np.isfinite(kf_scores)
+        glob[found], scores[found] = kf_glob[found], kf_scores[found]
+        return glob, nodes, scores
+
     def fine_given_node(
         self, nodes: np.ndarray, embeddings: np.ndarray, rasters: np.ndarray | None = None
     ) -> np.ndarray:
-        """Table II: the fine pose (N, 3) relative to given nodes, by this localizer's fine method."""
+        """Table II: the fine pose (N, 3) relative to given nodes, by this localizer's fine method
+        without a prior: registration over the node's keyframes (as relocalization does), or,
+        on maps without them, against the node's reference from the regressor's guess."""
         rel = self.regress(nodes, embeddings)
         if self.registrar is None:
             return rel
         if rasters is None:
             raise BevError("registration needs the S-BEV rasters")
-        rel = register_each(self.registrar, rasters, nodes, rel)
-        if self.refiner is not None:
-            rel = self.refiner.refine_relative(rasters, self.nodes_map[nodes], rel)
-        return rel
+        rel = register_each(self.registrar, rasters, nodes, rel)  # what stands where a node has no keyframes
+        if self.refiner is None:
+            return rel
+        return fine_by_keyframes(self.refiner, self._keyframes_of_node, rasters, self.nodes_map, nodes, rel)
 
     def localize_batch(
         self, rasters: np.ndarray, vote_k: int = 1, allowed_nodes: np.ndarray | None = None

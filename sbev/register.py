@@ -309,12 +309,17 @@ class KeyframeRefiner:
         spec: BevSpec,
         class_names: tuple[str, ...],
         conf: KeyframeConfig,
+        relocalize_deg: float = 0.0,
     ):
         if len(rasters) != len(poses_map) or poses_map.shape[1:] != (3,):
             raise BevError(f"keyframes: {len(rasters)} rasters but poses of shape {poses_map.shape}")
         self.poses_map = np.asarray(poses_map, np.float64)
         self.conf = conf
-        self._registrar = Registrar(rasters, spec, class_names, conf.search, cache_size=conf.cache_size)
+        # headings reach the node step's window when relocalizing; the near step passes its own
+        search = conf.search.model_copy(update={"search_deg": max(conf.search.search_deg, relocalize_deg)})
+        self._near_window = (conf.search.search_x_m, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
+        self._relocalize_window = (conf.search.search_x_m, conf.search.search_y_m, float(np.deg2rad(relocalize_deg)))
+        self._registrar = Registrar(rasters, spec, class_names, search, cache_size=conf.cache_size)
 
     def near(self, pose_map: np.ndarray) -> np.ndarray:
         """Ids of the candidate keyframes for a vehicle at ``pose_map``, nearest first."""
@@ -324,17 +329,41 @@ class KeyframeRefiner:
         ok = np.nonzero((dist <= c.max_distance_m) & (turn <= np.deg2rad(c.max_heading_deg)))[0]
         return ok[np.argsort(dist[ok])[: c.candidates]]
 
-    def refine(self, rasters: np.ndarray, poses_map: np.ndarray) -> np.ndarray:
-        """Poses (N, 3) in the map frame, each registered against its nearest keyframes from
-        ``poses_map`` (N, 3); where none is near, the pose given."""
-        out = np.array(poses_map, np.float64, copy=True)
-        for i, (raster, pose) in enumerate(zip(rasters, out, strict=True)):
+    def register(
+        self, rasters: np.ndarray, poses_map: np.ndarray, half_windows: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Each raster registered against the keyframes nearest its guess in ``poses_map`` (N, 3),
+        within ``half_windows`` (N, 3: x m, y m, heading rad; never wider than the config's) where
+        given: poses (N, 3) in the map frame and agreement scores (N,), both NaN where no
+        keyframe is near."""
+        out = np.full((len(rasters), 3), np.nan)
+        scores = np.full(len(rasters), np.nan)
+        for i, (raster, pose) in enumerate(zip(rasters, np.asarray(poses_map, np.float64), strict=True)):
             ids = self.near(pose)
             if len(ids):
                 kf = self.poses_map[ids]
-                j, r = self._registrar.register_best(raster, ids, se2_relative(kf, pose[None]))
-                out[i] = se2_compose(kf[j], r.pose_rel)
-        return out
+                win = self._near_window if half_windows is None else np.minimum(half_windows[i], self._near_window)
+                wins = [win] * len(ids)
+                j, r = self._registrar.register_best(raster, ids, se2_relative(kf, pose[None]), wins)
+                out[i], scores[i] = se2_compose(kf[j], r.pose_rel), r.score
+        return out, scores
+
+    def relocalize(self, raster: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, float]:
+        """Without a prior worth trusting: ``raster`` registered against each keyframe in ``ids``
+        (a node's), from the keyframe's own pose, within the near step's translation window and
+        the ``relocalize_deg`` heading window; the best agreement wins. Pose (3,) in the map
+        frame and its score; NaN where ``ids`` is empty."""
+        if not len(ids):
+            return np.full(3, np.nan), float("nan")
+        ids = np.asarray(ids)
+        j, r = self._registrar.register_best(raster, ids, np.zeros((len(ids), 3)), [self._relocalize_window] * len(ids))
+        return se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
+
+    def refine(self, rasters: np.ndarray, poses_map: np.ndarray) -> np.ndarray:
+        """Poses (N, 3) in the map frame, each registered against its nearest keyframes from
+        ``poses_map`` (N, 3); where none is near, the pose given."""
+        out, scores = self.register(rasters, poses_map)
+        return np.where(np.isfinite(scores)[:, None], out, poses_map)
 
     def refine_relative(self, rasters: np.ndarray, nodes_map: np.ndarray, rel: np.ndarray) -> np.ndarray:
         """As ``refine``, for poses ``rel`` (N, 3) given relative to nodes at ``nodes_map`` (N, 3)."""

@@ -39,6 +39,14 @@ class TrackConfig(BaseModel):
         ge=0.0,
         description="prior-seeded registration searches this many sigmas of the prediction (0: the map's window)",
     )
+    direct_max_sigma_m: float = Field(
+        0.75,
+        ge=0.0,
+        description="while prior-seeded and the filter's position sigma is below this (and its heading sigma "
+        "below direct_max_sigma_deg), register straight against the keyframes near the prediction, "
+        "skipping the node references (0: never)",
+    )
+    direct_max_sigma_deg: float = Field(1.0, ge=0.0)
     use_gnss: bool = True
     use_sbev: bool = True
 
@@ -62,6 +70,15 @@ def allowed_nodes(localizer: Localizer, filt: LocalizationFilter, conf: TrackCon
         return None
     nodes = nodes_in_prior(localizer.nodes_map, filt.x, P, localizer.reach_m, localizer.reach_rad)
     return nodes if len(nodes) else None
+
+
+def confident(filt: LocalizationFilter, max_sigma_m: float, max_sigma_deg: float) -> bool:
+    """The filter's largest position sigma and its heading sigma are both below these."""
+    P = filt.P
+    return bool(
+        np.sqrt(max(np.linalg.eigvalsh(P[:2, :2]))) < max_sigma_m
+        and np.sqrt(max(P[2, 2], 0.0)) < np.deg2rad(max_sigma_deg)
+    )
 
 
 def track_step(
@@ -113,6 +130,7 @@ def track_step(
             filt.x[None] if seeded else None,
             filt.P[None] if seeded and conf.prior_window_sigmas > 0 else None,
             conf.prior_window_sigmas,
+            seeded and confident(filt, conf.direct_max_sigma_m, conf.direct_max_sigma_deg),
         )[0]
         timings["match_regress"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()

@@ -101,3 +101,14 @@ def test_a_state_gnss_keeps_contradicting_is_restarted_from_the_fix():
     assert f.resets >= 1 and f.rejected >= f.config.gnss_reset_after
     assert np.hypot(*(f.x[:2] - truth[-1, :2])) < 3.0  # back on the fixes
     assert f.gnss_rejected_in_row < f.config.gnss_reset_after
+
+
+def test_confidence_needs_both_position_and_heading_sigmas_below_their_limits():
+    from sbev.tracking import confident
+
+    f = LocalizationFilter()
+    f.initialise(np.zeros(3), 0.5, np.deg2rad(0.4))
+    assert confident(f, 0.75, 1.0)
+    assert not confident(f, 0.4, 1.0)  # position sigma 0.5 m
+    assert not confident(f, 0.75, 0.3)
+    assert not confident(f, 0.0, 1.0)  # 0: never

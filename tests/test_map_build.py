@@ -16,7 +16,7 @@ from sbev.bundle import BundleError, load_bundle
 from sbev.datasets import open_drive
 from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_relative
-from sbev.localizer import Localizer
+from sbev.localizer import Localizer, prior_window
 from sbev.pipeline import drive_sbevs
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
 from sbev.sim.run import simulate
@@ -86,6 +86,20 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
             assert all(x.score is not None for x in meas)
             assert mae_x < m.metrics["mae_x_m"]  # registration refines the regressor's guess
         assert all(np.isfinite(x.distance) for x in meas)  # JSON answers carry it: never NaN
+    # a confident prior (what a tracking filter gives): straight to the keyframes near it, no node step
+    loc = Localizer(bundle)
+    prior = d.poses_map[test] + np.array([0.4, -0.3, np.deg2rad(0.5)])
+    cov = np.tile(np.diag([0.2**2, 0.2**2, np.deg2rad(0.3) ** 2]), (len(test), 1, 1))
+    calls = []
+    loc.registrar.register_best = lambda *a, **k: calls.append(a)  # the node step must not run
+    emb = loc.encode(sbev[test])
+    direct = loc.measure(emb, 1, None, sbev[test], prior, cov, 3.0, direct=True)
+    assert not calls
+    want, scores = loc.refiner.register(sbev[test], prior, prior_window(prior[:, 2], cov, 3.0))
+    assert np.isfinite(scores).all() and np.allclose([x.pose_map for x in direct], want)
+    err = np.linalg.norm(np.array([x.pose_map for x in direct])[:, :2] - d.poses_map[test, :2], axis=1)
+    assert np.median(err) < np.hypot(0.4, 0.3)  # better than the prior it started from
+    assert np.mean([x.node for x in direct] == frames.node[test]) > 0.9
 
 
 def test_build_is_deterministic(drive, bundle_path, tmp_path):

@@ -138,3 +138,34 @@ def test_the_reference_cache_is_bounded():
     for n in range(4):
         reg.register(refs[n], n, np.zeros(3))
     assert list(reg._cache) == [2, 3]
+
+
+def test_relocalization_finds_the_keyframe_the_query_was_seen_near_without_a_guess():
+    # four keyframes 3 m apart along one street, each from its own pose; the query stands 0.5 m
+    # past the third, turned 2 degrees: wider than the near step's heading window
+    ref = street(10)
+    along = np.array([[3.0 * k, 0.0, 0.0] for k in range(4)])
+    rasters = np.stack([seen_from(ref, p) for p in along])
+    poses_map = np.array([se2_compose(np.array([4.0, -2.0, 0.5]), p) for p in along])
+    refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig(), relocalize_deg=4.0)
+    truth_rel = np.array([6.5, 0.2, np.deg2rad(2.0)])  # in keyframe 0's frame
+    truth = se2_compose(poses_map[0], truth_rel)
+    pose, score = refiner.relocalize(seen_from(ref, truth_rel), np.arange(4))
+    assert np.isfinite(score)
+    assert np.hypot(*(pose[:2] - truth[:2])) < 0.3 and abs(np.rad2deg(angle_diff(pose[2], truth[2]))) < 1.0
+    assert np.isnan(refiner.relocalize(ref, np.zeros(0, np.int64))[1])  # nothing to try
+
+
+def test_keyframe_registration_keeps_to_the_windows_it_is_given():
+    ref = street(11)
+    poses_map = np.array([[0.0, 0.0, 0.0]])
+    refiner = KeyframeRefiner(ref[None], poses_map, SPEC, NAMES, KeyframeConfig(), relocalize_deg=4.0)
+    query = seen_from(ref, np.array([1.2, 0.0, np.deg2rad(3.0)]))
+    start = np.zeros((1, 3))
+    # a heading window of 0.5 degrees holds the answer near the guess even on a map that relocalizes at 4
+    pose, score = refiner.register(query[None], start, np.array([[1.5, 1.0, np.deg2rad(0.5)]]))
+    assert np.isfinite(score[0]) and abs(np.rad2deg(pose[0, 2])) <= 0.5 + 0.5 + 0.25
+    pose, _ = refiner.register(query[None], start)  # the near step's own 1.5 degrees: two 1-degree steps
+    assert abs(np.rad2deg(pose[0, 2])) <= 2.0 + 0.5 + 0.25
+    far, score = refiner.register(query[None], np.array([[40.0, 0.0, 0.0]]))
+    assert np.isnan(score[0]) and np.isnan(far).all()

@@ -96,9 +96,10 @@ def bundle_sbevs(
 
 def build_map(cache: Path, conf, drives: list[Path], progress: bool) -> Path:
     """The bundle for ``conf`` on ``drives``, built only when not cached."""
+    from models.build import BUILD_REVISION
     from models.build import main as build
 
-    key = key_of("bundle", json.loads(conf.model_dump_json()), [drive_key(p) for p in drives])
+    key = key_of("bundle", BUILD_REVISION, json.loads(conf.model_dump_json()), [drive_key(p) for p in drives])
     out = cache / "bundles" / f"{key}.tar.gz"
     if not out.is_file():
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -132,9 +132,21 @@ def _gnss_metrics(drive: Drive, truth: np.ndarray, scored: np.ndarray) -> dict:
 
 
 def evaluate_test(
-    cache: Path, bundle: Bundle, localizer: Localizer, test: TestData, track: TrackConfig, oracle, rows: bool, progress
+    cache: Path,
+    bundle: Bundle,
+    localizer: Localizer,
+    test: TestData,
+    track: TrackConfig,
+    oracle,
+    rows: bool,
+    progress,
+    workers: int = 1,
 ) -> tuple[TestRun, dict, np.ndarray]:
-    """The main row of one test (and its retrieval rows); returns the run, the rows and the S-BEVs."""
+    """The main row of one test (and its retrieval rows); returns the run, the rows and the S-BEVs.
+    The main row runs alone (its server time is reported); Table II and the retrieval rows then
+    share ``workers`` threads (the localizer is thread-safe, its FFTs and models release the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     m = bundle.manifest
     drive = test.drive
     if drive.poses_map is None:
@@ -146,22 +158,25 @@ def evaluate_test(
     scored = test.scored
     run = replay(localizer, drive, track, rasters=rasters, measure_at=scored)
     emb = localizer.encode(rasters[scored])
-    fine = localizer.fine_given_node(true_node[scored], emb, rasters[scored])
-    truth_rel = se2_relative(bundle.nodes_map[true_node[scored]], truth[scored])
-    metrics = {
-        **_metrics(truth, true_node, run, scored),
-        **fine_errors(fine, truth_rel),
-        **_gnss_metrics(drive, truth, scored),
-        "ms_per_frame": float(np.mean(run.ms[scored])),
-        "pipeline_ms_per_frame": pipeline_ms,
-    }
-    retrieval = {}
-    if rows:
-        all_emb = np.zeros((len(drive), emb.shape[1]), np.float32)
-        all_emb[scored] = emb
-        for name, conf in RETRIEVAL_ROWS.items():
-            r = replay(localizer, drive, conf, rasters=rasters, embeddings=all_emb, measure_at=scored)
-            retrieval[name] = _metrics(truth, true_node, r, scored)
+    all_emb = np.zeros((len(drive), emb.shape[1]), np.float32)
+    all_emb[scored] = emb
+
+    def row(conf: TrackConfig) -> dict:
+        r = replay(localizer, drive, conf, rasters=rasters, embeddings=all_emb, measure_at=scored)
+        return _metrics(truth, true_node, r, scored)
+
+    with ThreadPoolExecutor(max(1, workers)) as pool:
+        fine = pool.submit(localizer.fine_given_node, true_node[scored], emb, rasters[scored])
+        pending = {name: pool.submit(row, conf) for name, conf in RETRIEVAL_ROWS.items()} if rows else {}
+        retrieval = {name: f.result() for name, f in pending.items()}
+        truth_rel = se2_relative(bundle.nodes_map[true_node[scored]], truth[scored])
+        metrics = {
+            **_metrics(truth, true_node, run, scored),
+            **fine_errors(fine.result(), truth_rel),
+            **_gnss_metrics(drive, truth, scored),
+            "ms_per_frame": float(np.mean(run.ms[scored])),
+            "pipeline_ms_per_frame": pipeline_ms,
+        }
     return TestRun(metrics, run, truth, scored), retrieval, (rasters, true_node)
 
 
@@ -268,7 +283,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     for test in tests:
         _log(progress, f"test {test.name}: {len(test.scored)} frames")
         run, retrieval, (rasters, true_node) = evaluate_test(
-            cache, base, loc, test, suite.track, (), suite.retrieval_rows, progress
+            cache, base, loc, test, suite.track, (), suite.retrieval_rows, progress, workers
         )
         results["tests"][test.name] = {**run.metrics, "lane": test.lane, "weather": test.weather}
         runs[test.name] = run
@@ -284,7 +299,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
         results["fine_pose"]["regressor"] = {}
         for test in tests:
             _log(progress, f"fine pose regressor: test {test.name}")
-            run, _, _ = evaluate_test(cache, base, reg_loc, test, suite.track, (), False, progress)
+            run, _, _ = evaluate_test(cache, base, reg_loc, test, suite.track, (), False, progress, workers)
             results["fine_pose"]["regressor"][test.name] = run.metrics
     if "base" in suite.ablations:
         results["ablations"]["base"] = {k: dict(v) for k, v in results["tests"].items()}
@@ -297,7 +312,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
         section[name.removeprefix("oracle:")] = {}
         for test in tests:
             _log(progress, f"{name}: test {test.name}")
-            run, _, _ = evaluate_test(cache, bundle, vloc, test, suite.track, oracle, False, progress)
+            run, _, _ = evaluate_test(cache, bundle, vloc, test, suite.track, oracle, False, progress, workers)
             section[name.removeprefix("oracle:")][test.name] = run.metrics
     timings["tests_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
