@@ -318,6 +318,8 @@ class Localizer:
             if direct and prior is not None and self.refiner is not None:
                 windows = None if cov is None else prior_window(prior[:, 2], cov, prior_sigmas)
                 glob, scores = self.refiner.register(rasters, prior, windows)
+                # an optimum at the window's edge says the prior is off: the node step decides instead
+                scores[self.refiner.at_edge(prior, glob, windows)] = np.nan
             todo = np.nonzero(~np.isfinite(scores))[0]
             if len(todo):
                 glob[todo], matched[todo], scores[todo] = self._register_nodes(

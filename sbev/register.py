@@ -348,6 +348,19 @@ class KeyframeRefiner:
                 out[i], scores[i] = se2_compose(kf[j], r.pose_rel), r.score
         return out, scores
 
+    def at_edge(self, guesses_map: np.ndarray, poses_map: np.ndarray, half_windows: np.ndarray | None) -> np.ndarray:
+        """(N,) bool: registered ``poses_map`` that stopped within a tenth of the window's edge
+        around ``guesses_map`` in x, y or heading (in the guess's frame; the near step's window
+        bounds ``half_windows``)."""
+        win = np.asarray(self._near_window) if half_windows is None else np.minimum(half_windows, self._near_window)
+        win = np.broadcast_to(win, (len(poses_map), 3))
+        c = self.conf.search
+        # the heading grid reaches whole coarse steps past the window, then one fine step
+        steps = np.round(np.rad2deg(win[:, 2]) / c.coarse_step_deg) * c.coarse_step_deg
+        reach = np.stack([win[:, 0], win[:, 1], np.deg2rad(steps + (c.fine_step_deg if c.fine else 0.0))], axis=1)
+        off = np.abs(se2_relative(np.asarray(guesses_map, np.float64), np.asarray(poses_map, np.float64)))
+        return np.isfinite(off).all(axis=1) & np.any(off >= 0.9 * reach, axis=1)
+
     def relocalize(self, raster: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, float]:
         """Without a prior worth trusting: ``raster`` registered against each keyframe in ``ids``
         (a node's), from the keyframe's own pose, within the near step's translation window and

@@ -66,6 +66,11 @@ class TopoMap:
         """Nearest admissible node by topo-metric distance; frames with none get the nearest overall."""
         poses = as_poses(np.asarray(poses_map).reshape(-1, 3), "poses_map")
         t, h = self.config.translation_m, np.deg2rad(self.config.heading_deg)
+        if not len(poses):
+            empty = np.zeros(0)
+            return Assignment(
+                node=np.zeros(0, np.int64), translation_m=empty, heading_rad=empty, admissible=empty.astype(bool)
+            )
         parts = []
         for start in range(0, len(poses), chunk):
             d, a = self._gaps(poses[start : start + chunk])

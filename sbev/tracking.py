@@ -47,6 +47,13 @@ class TrackConfig(BaseModel):
         "skipping the node references (0: never)",
     )
     direct_max_sigma_deg: float = Field(1.0, ge=0.0)
+    min_sigma: tuple[float, float, float] = Field(
+        (2.4, 0.3, 1.0),
+        description="floor of the S-BEV measurement's sigmas (longitudinal m, lateral m, heading deg): the map's "
+        "covariance is fitted on its own held-out frames, easier than other weathers and lanes, and a "
+        "registration seeded by the filter is not independent of it. With a 1 m floor one wrong first "
+        "measurement (10 m along the road, at night) collapsed the filter onto itself",
+    )
     use_gnss: bool = True
     use_sbev: bool = True
 
@@ -70,6 +77,15 @@ def allowed_nodes(localizer: Localizer, filt: LocalizationFilter, conf: TrackCon
         return None
     nodes = nodes_in_prior(localizer.nodes_map, filt.x, P, localizer.reach_m, localizer.reach_rad)
     return nodes if len(nodes) else None
+
+
+def measurement_covariance(cov_vehicle: np.ndarray, min_sigma: tuple[float, float, float]) -> np.ndarray:
+    """``cov_vehicle`` (3, 3; long, lat, heading) with each sigma raised to at least ``min_sigma``
+    (m, m, deg); correlations kept."""
+    floor = np.array([min_sigma[0], min_sigma[1], np.deg2rad(min_sigma[2])])
+    sigma = np.sqrt(np.maximum(np.diag(cov_vehicle), 1e-18))
+    scale = np.maximum(floor / sigma, 1.0)
+    return cov_vehicle * np.outer(scale, scale)
 
 
 def confident(filt: LocalizationFilter, max_sigma_m: float, max_sigma_deg: float) -> bool:
@@ -110,7 +126,9 @@ def track_step(
     meas, accepted, searched = None, False, 0
     if measurement is not None:
         meas = measurement
-        accepted = filt.update_pose(t_s, meas.pose_map, localizer.covariance_vehicle)
+        accepted = filt.update_pose(
+            t_s, meas.pose_map, measurement_covariance(localizer.covariance_vehicle, conf.min_sigma)
+        )
     elif conf.use_sbev and (embedding is not None or raster is not None):
         t = time.perf_counter()
         if raster is not None:
@@ -130,11 +148,16 @@ def track_step(
             filt.x[None] if seeded else None,
             filt.P[None] if seeded and conf.prior_window_sigmas > 0 else None,
             conf.prior_window_sigmas,
-            seeded and confident(filt, conf.direct_max_sigma_m, conf.direct_max_sigma_deg),
+            # not right after a rejection: a seeded registration the filter refuses says the filter is off
+            seeded
+            and filt.rejected_in_row == 0
+            and confident(filt, conf.direct_max_sigma_m, conf.direct_max_sigma_deg),
         )[0]
         timings["match_regress"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
-        accepted = filt.update_pose(t_s, meas.pose_map, localizer.covariance_vehicle)
+        accepted = filt.update_pose(
+            t_s, meas.pose_map, measurement_covariance(localizer.covariance_vehicle, conf.min_sigma)
+        )
         timings["filter_update"] = (time.perf_counter() - t) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return StepResult(meas, accepted, searched, filt.x, filt.P, timings)

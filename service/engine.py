@@ -25,7 +25,7 @@ from sbev.camera import StereoRig
 from sbev.filter import FilterError, LocalizationFilter
 from sbev.geometry import covariance_map_from_vehicle
 from sbev.pipeline import FramePipeline
-from sbev.tracking import TrackConfig, track_step
+from sbev.tracking import TrackConfig, measurement_covariance, track_step
 from service import images
 from service.errors import Conflict, Invalid, NotFound, TooMany, Unauthorized, Unavailable
 from service.maps import MapRuntime, MapStore
@@ -355,7 +355,9 @@ class Engine:
         t = time.perf_counter()
         m = rt.localizer.localize(raster, self.track.vote_k)
         timings["match_regress"] = (time.perf_counter() - t) * 1e3
-        cov = covariance_map_from_vehicle(m.pose_map[2], rt.localizer.covariance_vehicle)
+        cov = covariance_map_from_vehicle(
+            m.pose_map[2], measurement_covariance(rt.localizer.covariance_vehicle, self.track.min_sigma)
+        )
         timings["total"] = (time.perf_counter() - t0) * 1e3
         out = FrameOut(
             session_id=None,

@@ -112,3 +112,14 @@ def test_confidence_needs_both_position_and_heading_sigmas_below_their_limits():
     assert not confident(f, 0.4, 1.0)  # position sigma 0.5 m
     assert not confident(f, 0.75, 0.3)
     assert not confident(f, 0.0, 1.0)  # 0: never
+
+
+def test_the_measurement_covariance_floor_raises_small_sigmas_and_keeps_correlations():
+    from sbev.tracking import measurement_covariance
+
+    cov = np.array([[0.01, 0.002, 0.0], [0.002, 0.25, 0.0], [0.0, 0.0, np.deg2rad(0.2) ** 2]])
+    out = measurement_covariance(cov, (1.0, 0.3, 1.0))
+    assert np.allclose(np.sqrt(np.diag(out)), [1.0, 0.5, np.deg2rad(1.0)])  # lateral 0.5 m stays
+    corr = lambda c: c[0, 1] / np.sqrt(c[0, 0] * c[1, 1])  # noqa: E731
+    assert np.isclose(corr(out), corr(cov))
+    assert np.all(np.linalg.eigvalsh(out) > 0)

@@ -169,3 +169,13 @@ def test_keyframe_registration_keeps_to_the_windows_it_is_given():
     assert abs(np.rad2deg(pose[0, 2])) <= 2.0 + 0.5 + 0.25
     far, score = refiner.register(query[None], np.array([[40.0, 0.0, 0.0]]))
     assert np.isnan(score[0]) and np.isnan(far).all()
+
+
+def test_an_optimum_at_the_window_edge_is_flagged():
+    ref = street(12)
+    refiner = KeyframeRefiner(ref[None], np.zeros((1, 3)), SPEC, NAMES, KeyframeConfig())
+    guess = np.zeros((3, 3))
+    poses = np.array([[0.3, 0.1, 0.0], [1.45, 0.0, 0.0], [0.0, 0.0, np.deg2rad(2.4)]])
+    assert list(refiner.at_edge(guess, poses, None)) == [False, True, True]  # 1.5 m, and 2 + 0.5 degrees
+    narrow = np.array([[0.3, 0.3, np.deg2rad(0.5)]] * 3)
+    assert list(refiner.at_edge(guess, poses, narrow)) == [True, True, True]

@@ -82,3 +82,9 @@ def test_highway_preset_and_errors():
         TopoConfig.preset("moon")
     with pytest.raises(TopoError, match="empty"):
         build_topo_map(np.zeros((0, 3)))
+
+
+def test_assigning_no_poses_gives_empty_arrays():
+    topo = build_topo_map(np.array([[0.0, 0.0, 0.0], [30.0, 0.0, 0.0]]))
+    a = topo.assign(np.zeros((0, 3)))
+    assert a.node.shape == (0,) and a.node.dtype == np.int64 and a.admissible.dtype == bool
