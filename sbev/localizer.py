@@ -48,6 +48,7 @@ class Measurement:
     distance: float  # squared L2 embedding distance to the nearest row of the node matched (registered against)
     candidates: tuple[tuple[int, float], ...]  # (node, distance) of the k nearest rows searched
     score: float | None = None  # registration agreement (fine_pose="register"), else None
+    direct: bool = False  # registered straight against keyframes from a trusted prior (no node step)
 
 
 def vote_nodes(rows_node: np.ndarray) -> np.ndarray:
@@ -306,6 +307,7 @@ class Localizer:
             raise BevError("no map rows to search (empty prior region)")
         n = len(embeddings)
         scores = np.full(n, np.nan)
+        is_direct = np.zeros(n, bool)
         matched = nodes.copy()  # the node whose rows (and reference) made the measurement: always among the rows
         if self.registrar is None:
             glob = se2_compose(self.nodes_map[nodes], self.regress(nodes, embeddings))
@@ -320,7 +322,8 @@ class Localizer:
                 glob, scores = self.refiner.register(rasters, prior, windows)
                 # an optimum at the window's edge says the prior is off: the node step decides instead
                 scores[self.refiner.at_edge(prior, glob, windows)] = np.nan
-            todo = np.nonzero(~np.isfinite(scores))[0]
+            is_direct = np.isfinite(scores)
+            todo = np.nonzero(~is_direct)[0]
             if len(todo):
                 glob[todo], matched[todo], scores[todo] = self._register_nodes(
                     embeddings[todo],
@@ -343,6 +346,7 @@ class Localizer:
                     float(dist[i][own][0]) if own.any() else float("nan"),
                     tuple((int(n), float(d)) for n, d in zip(rows_node[i], dist[i], strict=True) if n >= 0),
                     None if self.registrar is None else float(scores[i]),
+                    bool(is_direct[i]),
                 )
             )
         return out

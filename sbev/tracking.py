@@ -47,6 +47,11 @@ class TrackConfig(BaseModel):
         "skipping the node references (0: never)",
     )
     direct_max_sigma_deg: float = Field(1.0, ge=0.0)
+    min_sigma_direct: tuple[float, float, float] = Field(
+        (1.0, 0.3, 1.0),
+        description="as min_sigma, for measurements registered straight from a confident prior: their "
+        "errors are local (no node step to slide metres along the road), so they may count for more",
+    )
     min_sigma: tuple[float, float, float] = Field(
         (2.4, 0.3, 1.0),
         description="floor of the S-BEV measurement's sigmas (longitudinal m, lateral m, heading deg): the map's "
@@ -126,9 +131,8 @@ def track_step(
     meas, accepted, searched = None, False, 0
     if measurement is not None:
         meas = measurement
-        accepted = filt.update_pose(
-            t_s, meas.pose_map, measurement_covariance(localizer.covariance_vehicle, conf.min_sigma)
-        )
+        floor = conf.min_sigma_direct if meas.direct else conf.min_sigma
+        accepted = filt.update_pose(t_s, meas.pose_map, measurement_covariance(localizer.covariance_vehicle, floor))
     elif conf.use_sbev and (embedding is not None or raster is not None):
         t = time.perf_counter()
         if raster is not None:
@@ -155,9 +159,8 @@ def track_step(
         )[0]
         timings["match_regress"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
-        accepted = filt.update_pose(
-            t_s, meas.pose_map, measurement_covariance(localizer.covariance_vehicle, conf.min_sigma)
-        )
+        floor = conf.min_sigma_direct if meas.direct else conf.min_sigma
+        accepted = filt.update_pose(t_s, meas.pose_map, measurement_covariance(localizer.covariance_vehicle, floor))
         timings["filter_update"] = (time.perf_counter() - t) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return StepResult(meas, accepted, searched, filt.x, filt.P, timings)
