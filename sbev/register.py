@@ -338,22 +338,25 @@ class KeyframeRefiner:
         keyframe is near."""
         out = np.full((len(rasters), 3), np.nan)
         scores = np.full(len(rasters), np.nan)
+        wins = self._windows(half_windows, len(rasters))
         for i, (raster, pose) in enumerate(zip(rasters, np.asarray(poses_map, np.float64), strict=True)):
             ids = self.near(pose)
             if len(ids):
                 kf = self.poses_map[ids]
-                win = self._near_window if half_windows is None else np.minimum(half_windows[i], self._near_window)
-                wins = [win] * len(ids)
-                j, r = self._registrar.register_best(raster, ids, se2_relative(kf, pose[None]), wins)
+                j, r = self._registrar.register_best(raster, ids, se2_relative(kf, pose[None]), [wins[i]] * len(ids))
                 out[i], scores[i] = se2_compose(kf[j], r.pose_rel), r.score
         return out, scores
+
+    def _windows(self, half_windows: np.ndarray | None, n: int) -> np.ndarray:
+        """(n, 3) half-windows of the near step: those given, never wider than its own."""
+        near = np.asarray(self._near_window)
+        return np.broadcast_to(near if half_windows is None else np.minimum(half_windows, near), (n, 3))
 
     def at_edge(self, guesses_map: np.ndarray, poses_map: np.ndarray, half_windows: np.ndarray | None) -> np.ndarray:
         """(N,) bool: registered ``poses_map`` that stopped within a tenth of the window's edge
         around ``guesses_map`` in x, y or heading (in the guess's frame; the near step's window
         bounds ``half_windows``)."""
-        win = np.asarray(self._near_window) if half_windows is None else np.minimum(half_windows, self._near_window)
-        win = np.broadcast_to(win, (len(poses_map), 3))
+        win = self._windows(half_windows, len(poses_map))
         c = self.conf.search
         # the heading grid reaches whole coarse steps past the window, then one fine step
         steps = np.round(np.rad2deg(win[:, 2]) / c.coarse_step_deg) * c.coarse_step_deg
@@ -377,7 +380,3 @@ class KeyframeRefiner:
         ``poses_map`` (N, 3); where none is near, the pose given."""
         out, scores = self.register(rasters, poses_map)
         return np.where(np.isfinite(scores)[:, None], out, poses_map)
-
-    def refine_relative(self, rasters: np.ndarray, nodes_map: np.ndarray, rel: np.ndarray) -> np.ndarray:
-        """As ``refine``, for poses ``rel`` (N, 3) given relative to nodes at ``nodes_map`` (N, 3)."""
-        return se2_relative(nodes_map, self.refine(rasters, se2_compose(nodes_map, rel)))

@@ -77,10 +77,9 @@ def allowed_nodes(localizer: Localizer, filt: LocalizationFilter, conf: TrackCon
     """Nodes the prior allows, or None to search the whole map (not gated, not confident, or lost)."""
     if not conf.gated or not filt.initialised or filt.rejected_in_row >= conf.gate_release_after:
         return None
-    P = filt.P
-    if np.sqrt(max(np.linalg.eigvalsh(P[:2, :2]))) > conf.gate_max_sigma_m:
+    if position_sigma_m(filt) > conf.gate_max_sigma_m:
         return None
-    nodes = nodes_in_prior(localizer.nodes_map, filt.x, P, localizer.reach_m, localizer.reach_rad)
+    nodes = nodes_in_prior(localizer.nodes_map, filt.x, filt.P, localizer.reach_m, localizer.reach_rad)
     return nodes if len(nodes) else None
 
 
@@ -93,13 +92,14 @@ def measurement_covariance(cov_vehicle: np.ndarray, min_sigma: tuple[float, floa
     return cov_vehicle * np.outer(scale, scale)
 
 
+def position_sigma_m(filt: LocalizationFilter) -> float:
+    """The filter's largest position sigma (the major axis of its position ellipse)."""
+    return float(np.sqrt(max(np.linalg.eigvalsh(filt.P[:2, :2]))))
+
+
 def confident(filt: LocalizationFilter, max_sigma_m: float, max_sigma_deg: float) -> bool:
     """The filter's largest position sigma and its heading sigma are both below these."""
-    P = filt.P
-    return bool(
-        np.sqrt(max(np.linalg.eigvalsh(P[:2, :2]))) < max_sigma_m
-        and np.sqrt(max(P[2, 2], 0.0)) < np.deg2rad(max_sigma_deg)
-    )
+    return position_sigma_m(filt) < max_sigma_m and np.sqrt(max(filt.P[2, 2], 0.0)) < np.deg2rad(max_sigma_deg)
 
 
 def track_step(
@@ -131,8 +131,6 @@ def track_step(
     meas, accepted, searched = None, False, 0
     if measurement is not None:
         meas = measurement
-        floor = conf.min_sigma_direct if meas.direct else conf.min_sigma
-        accepted = filt.update_pose(t_s, meas.pose_map, measurement_covariance(localizer.covariance_vehicle, floor))
     elif conf.use_sbev and (embedding is not None or raster is not None):
         t = time.perf_counter()
         if raster is not None:
@@ -158,6 +156,7 @@ def track_step(
             and confident(filt, conf.direct_max_sigma_m, conf.direct_max_sigma_deg),
         )[0]
         timings["match_regress"] = (time.perf_counter() - t) * 1e3
+    if meas is not None:
         t = time.perf_counter()
         floor = conf.min_sigma_direct if meas.direct else conf.min_sigma
         accepted = filt.update_pose(t_s, meas.pose_map, measurement_covariance(localizer.covariance_vehicle, floor))

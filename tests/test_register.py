@@ -7,7 +7,7 @@ import pytest
 from models.augment import warp_sbev
 from sbev.bev import BevSpec
 from sbev.errors import BevError
-from sbev.geometry import angle_diff, se2_compose, se2_relative
+from sbev.geometry import angle_diff, se2_compose
 from sbev.labels import SBEV_CLASSES
 from sbev.localizer import prior_window
 from sbev.register import KeyframeConfig, KeyframeRefiner, RegisterConfig, Registrar
@@ -117,8 +117,6 @@ def test_keyframe_refinement_recovers_the_pose_from_a_metre_off():
     assert list(refiner.near(start)) == [1, 0]  # nearest first
     got = refiner.refine(query[None], start[None])[0]
     assert np.hypot(*(got[:2] - truth[:2])) < 0.3 and abs(np.rad2deg(angle_diff(got[2], truth[2]))) < 0.5
-    rel = refiner.refine_relative(query[None], poses[:1], se2_relative(poses[0], start)[None])[0]
-    assert np.allclose(se2_compose(poses[0], rel), got)
 
 
 def test_keyframes_far_away_or_facing_back_leave_the_pose_alone():
