@@ -120,3 +120,29 @@ def test_localize_refuses_an_unknown_fine_pose_before_any_work(tiny_bundle, tiny
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "fine pose 'nope'" in lines[0]
     assert not (tmp_path / "t.tum").exists()
+
+
+def test_sigterm_stops_cleanly_and_removes_the_map_extraction(tiny_bundle, tiny_drive, tmp_path):
+    import os
+    import signal
+    import time
+
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    out = tmp_path / "t.tum"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sbev.cli.main", "localize", str(tiny_bundle), str(tiny_drive), "--out", str(out)],
+        env={**os.environ, "TMPDIR": str(scratch)},
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while not list(scratch.glob("sbev-bundle-*")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(scratch.glob("sbev-bundle-*")), "the map was never extracted"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines()[-1] == "terminated"
+    assert not list(scratch.glob("sbev-bundle-*"))  # the extraction went with the process
+    assert not out.exists()

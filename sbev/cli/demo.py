@@ -12,7 +12,6 @@ Ctrl-C stops the clients, then the server (which drains), and exits.
 
 from __future__ import annotations
 
-import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -85,10 +84,6 @@ def _table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
-def _interrupt(_signum, _frame) -> None:
-    raise KeyboardInterrupt
-
-
 def run_demo(
     out: Path,
     cache: Path | None,
@@ -115,7 +110,6 @@ def run_demo(
         bundle, out / "server", env={"SBEV_SESSIONS": "memory"}, http_port=http_port, grpc_port=grpc_port
     )
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, _interrupt)  # `kill` or a supervisor: the same clean stop as Ctrl-C
     results: dict[str, dict] = {}
     errors: list[str] = []
     try:

@@ -5,6 +5,7 @@ Errors of the library end here as one line on stderr and exit code 1.
 
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -339,8 +340,22 @@ def tour_cmd(out: Annotated[Path, typer.Option("--out")] = Path("tour_out")) -> 
     run_tour(out)
 
 
+_terminated = False
+
+
+def _terminate(_signum, _frame) -> None:
+    """SIGTERM (``kill``, a supervisor, a CI timeout) stops a command as Ctrl-C does: ``finally``
+    blocks and exit handlers run, so temporary map extractions and staging folders are removed
+    (the default action of SIGTERM ends the process without either)."""
+    global _terminated
+    _terminated = True
+    raise KeyboardInterrupt
+
+
 def main() -> None:
-    """Usage errors are typer's (exit 2); the library's errors become one line and exit 1."""
+    """Usage errors are typer's (exit 2); the library's errors become one line and exit 1;
+    Ctrl-C exits 130 and SIGTERM 143, both after cleaning up."""
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         app()
     except (SbevError, ServiceError) as exc:
@@ -351,9 +366,11 @@ def main() -> None:
         where = ".".join(str(p) for p in first["loc"]) or "input"
         typer.echo(f"error: invalid setting {where}: {first['msg']}", err=True)
         sys.exit(1)
-    except KeyboardInterrupt:
-        typer.echo("aborted", err=True)
-        sys.exit(130)
+    except SystemExit as exc:
+        if exc.code != 130:  # typer's exit for a KeyboardInterrupt
+            raise
+        typer.echo("terminated" if _terminated else "aborted", err=True)
+        sys.exit(143 if _terminated else 130)
 
 
 if __name__ == "__main__":

@@ -165,7 +165,8 @@ def evaluate_test(
         r = replay(localizer, drive, conf, rasters=rasters, embeddings=all_emb, measure_at=scored)
         return _metrics(truth, true_node, r, scored)
 
-    with ThreadPoolExecutor(max(1, workers)) as pool:
+    pool = ThreadPoolExecutor(max(1, workers))
+    try:
         fine = pool.submit(localizer.fine_given_node, true_node[scored], emb, rasters[scored])
         pending = {name: pool.submit(row, conf) for name, conf in RETRIEVAL_ROWS.items()} if rows else {}
         retrieval = {name: f.result() for name, f in pending.items()}
@@ -177,6 +178,8 @@ def evaluate_test(
             "ms_per_frame": float(np.mean(run.ms[scored])),
             "pipeline_ms_per_frame": pipeline_ms,
         }
+    finally:  # on Ctrl-C or SIGTERM the rows not started are dropped; running ones finish (threads can't be stopped)
+        pool.shutdown(wait=True, cancel_futures=True)
     return TestRun(metrics, run, truth, scored), retrieval, (rasters, true_node)
 
 
