@@ -30,6 +30,14 @@ class TrackConfig(BaseModel):
     gate_release_after: int = Field(
         10, ge=1, description="after this many measurements in a row rejected, search the whole map again"
     )
+    lost_global_every: int = Field(
+        5,
+        ge=1,
+        description="once released, search the whole map on every this many frames only and keep the prior's "
+        "gate in between (1: every frame). A whole-map match the filter rejects too says nothing against the "
+        "prior, and on a road whose stretches look alike (a highway) it is rejected for good: with 1 the gate "
+        "never closed again while GNSS held the filter (highway rain: node accuracy 73.5 %, with 5 94.2 %)",
+    )
     prior_seeded: bool = Field(
         True,
         description="registration starts from the filter's prediction while retrieval is gated, not the regressor's",
@@ -75,12 +83,19 @@ class StepResult:
 
 def allowed_nodes(localizer: Localizer, filt: LocalizationFilter, conf: TrackConfig) -> np.ndarray | None:
     """Nodes the prior allows, or None to search the whole map (not gated, not confident, or lost)."""
-    if not conf.gated or not filt.initialised or filt.rejected_in_row >= conf.gate_release_after:
+    if not conf.gated or not filt.initialised or lost(filt, conf):
         return None
     if position_sigma_m(filt) > conf.gate_max_sigma_m:
         return None
     nodes = nodes_in_prior(localizer.nodes_map, filt.x, filt.P, localizer.reach_m, localizer.reach_rad)
     return nodes if len(nodes) else None
+
+
+def lost(filt: LocalizationFilter, conf: TrackConfig) -> bool:
+    """This frame searches the whole map: ``gate_release_after`` measurements in a row rejected,
+    and (with ``lost_global_every`` > 1) it is one of the frames that retry globally."""
+    extra = filt.rejected_in_row - conf.gate_release_after
+    return extra >= 0 and extra % conf.lost_global_every == 0
 
 
 def measurement_covariance(cov_vehicle: np.ndarray, min_sigma: tuple[float, float, float]) -> np.ndarray:

@@ -123,3 +123,19 @@ def test_the_measurement_covariance_floor_raises_small_sigmas_and_keeps_correlat
     corr = lambda c: c[0, 1] / np.sqrt(c[0, 0] * c[1, 1])  # noqa: E731
     assert np.isclose(corr(out), corr(cov))
     assert np.all(np.linalg.eigvalsh(out) > 0)
+
+
+def test_a_lost_filter_retries_the_whole_map_periodically_and_its_gate_in_between():
+    from sbev.tracking import TrackConfig, lost
+
+    f = LocalizationFilter()
+    every = TrackConfig(gate_release_after=10, lost_global_every=5)
+    always = TrackConfig(gate_release_after=10, lost_global_every=1)
+    searched = {}
+    for conf, name in ((every, "every"), (always, "always")):
+        searched[name] = []
+        for k in range(25):
+            f.rejected_in_row = k
+            searched[name].append(lost(f, conf))
+    assert [k for k, g in enumerate(searched["every"]) if g] == [10, 15, 20]
+    assert [k for k, g in enumerate(searched["always"]) if g] == list(range(10, 25))
