@@ -33,6 +33,17 @@ def plot_errors(path: Path, run, title: str) -> None:
     save_figure(fig, path)
 
 
+def _route_layout(xy_m: np.ndarray) -> tuple[int, int, dict]:
+    """Rows, columns and figure size for the two route panels at equal axes: side by side for a
+    compact route, one above the other for a long thin one (a highway), so neither fills its
+    canvas with blank margins."""
+    span = np.ptp(xy_m, axis=0) if len(xy_m) else np.ones(2)
+    ratio = float(np.clip(span[1] / max(span[0], 1e-6), 0.05, 20.0))  # height / width
+    if ratio < 0.3:
+        return 2, 1, {"figsize": (14, min(2 * (12 * max(ratio, 0.12)) + 2.0, 14.0))}
+    return 1, 2, {"figsize": (14, min(6.0 * ratio + 1.5, 9.0))}
+
+
 def plot_route(path: Path, run, nodes_map: np.ndarray, title: str) -> None:
     s = run.scored
     truth = run.truth_map
@@ -40,7 +51,9 @@ def plot_route(path: Path, run, nodes_map: np.ndarray, title: str) -> None:
     err_raw = np.linalg.norm(raw[:, :2] - truth[s, :2], axis=1)
     err_fused = np.linalg.norm(fused[:, :2] - truth[s, :2], axis=1)
     vmax = float(np.nanpercentile(np.concatenate([err_raw, err_fused]), 95)) if np.isfinite(err_fused).any() else 1.0
-    fig, axes = plt.subplots(1, 2, figsize=(14, 7), sharex=True, sharey=True)
+    rows, cols, size = _route_layout(truth[:, :2])
+    fig, axes = plt.subplots(rows, cols, sharex=True, sharey=True, **size)
+    axes = axes.ravel()
     for ax, est, err, label in ((axes[0], raw, err_raw, "raw S-BEV"), (axes[1], fused, err_fused, "filtered")):
         ax.plot(truth[:, 0], truth[:, 1], color="0.6", lw=1, label="ground truth")
         ax.scatter(nodes_map[:, 0], nodes_map[:, 1], marker="^", s=18, color="k", label="map nodes")
@@ -50,9 +63,11 @@ def plot_route(path: Path, run, nodes_map: np.ndarray, title: str) -> None:
         )
         ax.set_aspect("equal")
         ax.set_title(f"{label}: mean position error {np.nanmean(err):.2f} m")
-        ax.set_xlabel("x [m]")
+        if ax is axes[-1] or rows == 1:
+            ax.set_xlabel("x [m]")
         ax.legend(loc="best", fontsize=8)
-    axes[0].set_ylabel("y [m]")
+    for ax in axes[:1] if rows == 1 else axes:
+        ax.set_ylabel("y [m]")
     fig.colorbar(sc, ax=axes, shrink=0.7, label="position error [m]")
     fig.suptitle(title)
     save_figure(fig, path)
