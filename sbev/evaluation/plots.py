@@ -38,9 +38,9 @@ def _route_layout(xy_m: np.ndarray) -> tuple[int, int, dict]:
     compact route, one above the other for a long thin one (a highway), so neither fills its
     canvas with blank margins."""
     span = np.ptp(xy_m, axis=0) if len(xy_m) else np.ones(2)
-    ratio = float(np.clip(span[1] / max(span[0], 1e-6), 0.05, 20.0))  # height / width
+    ratio = max(float(span[1]) / max(float(span[0]), 1e-6), 0.12)  # height / width; the caps bound tall ones
     if ratio < 0.3:
-        return 2, 1, {"figsize": (14, min(2 * (12 * max(ratio, 0.12)) + 2.0, 14.0))}
+        return 2, 1, {"figsize": (14, min(24.0 * ratio + 2.0, 14.0))}  # two 12-inch-wide panels
     return 1, 2, {"figsize": (14, min(6.0 * ratio + 1.5, 9.0))}
 
 
