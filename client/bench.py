@@ -22,26 +22,33 @@ from tqdm import tqdm
 
 from client.http import LocalizationClient
 from client.local_sbev import LocalSbev
+from client.replay import drive_frame
 from client.results import Frame
 from client.streaming import StreamingClient
 from sbev.datasets import open_drive
 from sbev.io import png_bytes
 
 
-def _frames(drive, n: int, sbevs: np.ndarray | None) -> list[Frame]:
-    """``n`` frames at 10 Hz: the S-BEVs given, or the drive's stereo pairs, looped as needed."""
-    speed, yaw, _ = drive.sensor_rows()
-    loop = len(drive) if sbevs is None else len(sbevs)
+def _frames(drive, n: int, sbevs: np.ndarray | None) -> tuple[list[Frame], bool]:
+    """``n`` consecutive frames from the drive's first, as its vehicle sends them (time, INS
+    velocities, GNSS fixes where the drive has them): the S-BEVs given, one per frame, or the
+    stereo pairs. A drive shorter than ``n`` is looped, time running on; the vehicle then jumps
+    back to the start, which a tracking filter sees as a teleport (the flag says so)."""
+    speed, yaw, fixes = drive.sensor_rows()
+    length = len(drive) if sbevs is None else min(len(drive), len(sbevs))
+    t0 = float(drive.timestamps_s[0])
+    period = float(drive.timestamps_s[length - 1]) - t0 + 0.1
     out = []
     for i in range(n):
-        j = i % loop
-        t = float(i) * 0.1
+        j = i % length
+        t = float(drive.timestamps_s[j]) - t0 + (i // length) * period
+        fix = fixes.get(j) if i < length else None  # a looped pass sends no fixes of the old place
         if sbevs is not None:
-            out.append(Frame(t, float(speed[j]), float(yaw[j]), sbev=png_bytes(sbevs[j])))
+            out.append(drive_frame(t, speed[j], yaw[j], fix, sbev=png_bytes(sbevs[j])))
         else:
-            left, right = png_bytes(drive.left_rgb(j), True), png_bytes(drive.right_rgb(j), True)
-            out.append(Frame(t, float(speed[j]), float(yaw[j]), left=left, right=right))
-    return out
+            out.append(drive_frame(t, speed[j], yaw[j], fix, left=png_bytes(drive.left_rgb(j), True),
+                                   right=png_bytes(drive.right_rgb(j), True)))  # fmt: skip
+    return out, n > length
 
 
 class _RawFramePoster:
@@ -87,6 +94,7 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
     (a camera's), the next frame on its slot or at once when late."""
     latencies: list[list[float]] = [[] for _ in range(sessions)]
     server_ms: list[list[float]] = [[] for _ in range(sessions)]
+    accepted: list[list[bool]] = [[] for _ in range(sessions)]
     errors: list[str] = []
     barrier = threading.Barrier(sessions + 1)
 
@@ -111,6 +119,7 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
                 est = send(f)
                 latencies[k].append((time.perf_counter() - t) * 1e3)
                 server_ms[k].append(est.timings_ms.get("total", float("nan")))
+                accepted[k].append(est.measurement is not None and est.measurement.accepted)
                 bar.update(1)
             if protocol == "grpc":
                 stream.close()
@@ -132,6 +141,7 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
     wall = time.perf_counter() - t0
     lat = np.concatenate([np.array(x) for x in latencies]) if any(latencies) else np.zeros(0)
     srv = np.concatenate([np.array(x) for x in server_ms]) if any(server_ms) else np.zeros(0)
+    acc = np.concatenate([np.array(x, bool) for x in accepted]) if any(accepted) else np.zeros(0, bool)
     return {
         "protocol": protocol,
         "sessions": sessions,
@@ -141,13 +151,16 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
         "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
         "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
         "server_ms_p50": float(np.nanpercentile(srv, 50)) if len(srv) else None,
+        # frames whose S-BEV measurement the session's filter accepted: near 0 says the drive is not
+        # of the map's world, and the figures are those of lost sessions searching the whole map
+        "accepted_share": float(acc.mean()) if len(acc) else None,
         "errors": errors,
     }
 
 
 def bench_service(
     bundle: Path,
-    drive_path: Path | None,
+    drive_path: Path,
     sessions: int = 16,
     sbev_frames: int = 60,
     stereo_sessions: tuple[int, ...] = (1, 2),
@@ -156,34 +169,26 @@ def bench_service(
     rate_hz: float = 10.0,
 ) -> dict:
     """S-BEV frames from ``sessions`` sessions at ``rate_hz`` each (the target case) and as fast as
-    they are answered (the ceiling); stereo frames at ``rate_hz`` from one and two sessions."""
+    they are answered (the ceiling); stereo frames at ``rate_hz`` from one and two sessions. Every
+    session drives ``drive_path`` (a drive of the map's world) from its start, with its odometry
+    and GNSS, so the server tracks it as it would a vehicle."""
     workers = workers or max(1, os.cpu_count() or 1)
+    drive = open_drive(drive_path)
+    local = LocalSbev(bundle, drive.rig)
+    speed, yaw, _ = drive.sensor_rows()
+    n = min(len(drive), sbev_frames + 1)
+    sbevs = np.stack(
+        [
+            local.frame(float(drive.timestamps_s[i]), speed[i], yaw[i], drive.left_rgb(i), drive.right_rgb(i))
+            for i in tqdm(range(n), desc="client S-BEVs", unit="frame")
+        ]
+    )
+    sbev_list, sbev_looped = _frames(drive, sbev_frames + 1, sbevs)
+    stereo_list, stereo_looped = _frames(drive, stereo_frames + 1, None)
+    from service.process import start_server
+
     with tempfile.TemporaryDirectory(prefix="sbev-bench-") as tmp:
-        tmp = Path(tmp)
-        if drive_path is None:  # a half-resolution car drive of the synthetic world
-            from sbev.sim.run import simulate
-            from sbev.sim.scene import SimConfig
-
-            drive_path = simulate(
-                SimConfig(route="kitti00", seed=3, vehicle="V2", resolution="half", frames=40),
-                tmp / "drive" / "clone",
-                progress=False,
-            )
-        drive = open_drive(drive_path)
-        local = LocalSbev(bundle, drive.rig)
-        speed, yaw, _ = drive.sensor_rows()
-        n = min(len(drive), 40)
-        sbevs = np.stack(
-            [
-                local.frame(float(drive.timestamps_s[i]), speed[i], yaw[i], drive.left_rgb(i), drive.right_rgb(i))
-                for i in range(n)
-            ]
-        )
-        sbev_list = _frames(drive, sbev_frames + 1, sbevs)
-        stereo_list = _frames(drive, stereo_frames + 1, None)
-        from service.process import start_server
-
-        server = start_server(bundle, tmp, env={"SBEV_MAX_FPS": "100000", "SBEV_CPU_WORKERS": str(workers)})
+        server = start_server(bundle, Path(tmp), env={"SBEV_MAX_FPS": "100000", "SBEV_CPU_WORKERS": str(workers)})
         http_url, grpc_target = server.http_url, server.grpc_target
         results = []
         try:
@@ -201,8 +206,11 @@ def bench_service(
     return {
         "machine": {"cpu_count": os.cpu_count(), "server_cpu_workers": workers},
         "bundle": str(bundle),
+        "drive": str(drive_path),
+        "drive_looped": {"sbev": sbev_looped, "stereo": stereo_looped},
         "sbev_px": int(sbevs.shape[1]),
         "stereo_image_px": [drive.rig.width_px, drive.rig.height_px],
-        "note": "client and server share the machine; latency is measured at the client, frames pre-encoded",
+        "note": "client and server share the machine; latency is measured at the client, frames pre-encoded; "
+        "each session drives the drive from its start (first frame before the clock: no prior yet)",
         "scenarios": results,
     }

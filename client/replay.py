@@ -55,6 +55,15 @@ def _summary(r: ReplayResult, protocol: str) -> dict:
     return out
 
 
+def drive_frame(t_s: float, speed_mps: float, yaw_rate_radps: float, fix, **payload) -> Frame:
+    """A drive's frame as a client sends it: time, INS velocities, the GNSS fix ``(xy_m, sigma_m)``
+    where the frame has one (from ``Drive.sensor_rows``), and the ``payload`` (stereo pair or S-BEV)."""
+    common = dict(timestamp_s=float(t_s), speed_mps=float(speed_mps), yaw_rate_radps=float(yaw_rate_radps))
+    if fix is not None:
+        common.update(gnss_xy_m=(float(fix[0][0]), float(fix[0][1])), gnss_sigma_m=float(fix[1]))
+    return Frame(**common, **payload)
+
+
 def replay_drive(
     drive_path: Path,
     http: str | None = None,
@@ -110,14 +119,12 @@ def replay_drive(
                 if wait > 0:
                     time.sleep(wait)
             left, right = drive.left_rgb(i), drive.right_rgb(i)
-            fix = fixes.get(i)
-            common = dict(timestamp_s=t, speed_mps=float(speed[i]), yaw_rate_radps=float(yaw[i]))
-            if fix is not None:
-                common.update(gnss_xy_m=(float(fix[0][0]), float(fix[0][1])), gnss_sigma_m=fix[1])
             if local is not None:
-                frame = Frame(**common, sbev=local.frame(t, speed[i], yaw[i], left, right))
+                frame = drive_frame(
+                    t, speed[i], yaw[i], fixes.get(i), sbev=local.frame(t, speed[i], yaw[i], left, right)
+                )
             else:
-                frame = Frame(**common, left=left, right=right)
+                frame = drive_frame(t, speed[i], yaw[i], fixes.get(i), left=left, right=right)
             t0 = time.perf_counter()
             est: Estimate = stream.localize(frame) if stream else http_client.send_frame(session.session_id, frame)
             latency[i] = (time.perf_counter() - t0) * 1e3

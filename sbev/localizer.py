@@ -87,6 +87,9 @@ def nodes_in_prior(
     return np.nonzero((m2 <= chi2) & heading_ok)[0]
 
 
+# a prior heading sigma from which on the prior's heading is no guess at all (a GNSS start: pi)
+HEADING_UNKNOWN_RAD = 1.0
+
 FINE_POSES: tuple[str, ...] = get_args(FinePoseConfig.model_fields["method"].annotation)
 
 
@@ -370,11 +373,34 @@ class Localizer:
                 window = lambda n, q: prior_window(self.nodes_map[n, 2], cov[q], prior_sigmas)  # noqa: E731
         else:
             guess = lambda n, q: self.regress(n, embeddings[q])  # noqa: E731
+        retrieved = nodes
         nodes, rel, scores = register_candidates(
-            self.registrar, rasters, nodes, rows_node, guess, self.register_candidates, window
+            self.registrar, rasters, retrieved, rows_node, guess, self.register_candidates, window
         )
-        glob = se2_compose(self.nodes_map[nodes], rel)
         scores = np.asarray(scores, np.float64)
+        blind = np.zeros(len(nodes), bool)
+        if prior is not None and cov is not None:
+            blind = cov[:, 2, 2] >= HEADING_UNKNOWN_RAD**2
+        if blind.any():
+            # a filter started from a GNSS fix knows no heading (sigma pi), its 0 is no guess: the
+            # regressor's heading at the prior's position competes with it, the better agreement
+            # wins. Seeded with heading 0 alone, a car starting past a corner was matched 84 degrees
+            # off. (A filter restarted from a fix keeps its last heading, sigma 0.5 rad: letting the
+            # regressor compete there too cost the highway's other lane 0.6 m of lateral error.)
+            b = np.nonzero(blind)[0]
+
+            def guess_b(n: np.ndarray, q: np.ndarray) -> np.ndarray:
+                g = se2_relative(self.nodes_map[n], prior[b[q]])
+                g[:, 2] = self.regress(n, embeddings[b[q]])[:, 2]
+                return g
+
+            window_b = lambda n, q: prior_window(self.nodes_map[n, 2], cov[b[q]], prior_sigmas)  # noqa: E731
+            n_b, rel_b, s_b = register_candidates(
+                self.registrar, rasters[b], retrieved[b], rows_node[b], guess_b, self.register_candidates, window_b
+            )
+            better = np.asarray(s_b, np.float64) > scores[b]
+            nodes[b[better]], rel[b[better]], scores[b[better]] = n_b[better], rel_b[better], np.asarray(s_b)[better]
+        glob = se2_compose(self.nodes_map[nodes], rel)
         if self.refiner is None:
             return glob, nodes, scores
         if prior is None:  # nothing to trust but the node step's node: relocalize over its keyframes

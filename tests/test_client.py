@@ -69,3 +69,23 @@ def test_bev_in_a_bundles_spec_is_what_a_client_sends(tiny_drive, tiny_bundle, t
     for i in (0, 7, 39):
         r = cv2.imread(str(out / f"sbev_{i:05d}.png"), cv2.IMREAD_UNCHANGED)
         np.testing.assert_array_equal(r, tiny_sbevs[i])
+
+
+def test_the_service_benchmark_sends_a_drive_as_its_vehicle_does(tiny_drive, tiny_sbevs):
+    from client.bench import _frames
+    from sbev.datasets import open_drive
+
+    drive = open_drive(tiny_drive)
+    _, _, fixes = drive.sensor_rows()
+    frames, looped = _frames(drive, 30, tiny_sbevs)
+    assert not looped and len(frames) == 30
+    t = np.array([f.timestamp_s for f in frames])
+    assert np.allclose(t, drive.timestamps_s[:30] - drive.timestamps_s[0])  # consecutive, from the start
+    with_fix = [i for i, f in enumerate(frames) if f.gnss_xy_m is not None]
+    assert with_fix == sorted(k for k in fixes if k < 30) and with_fix  # the drive's GNSS goes along
+    assert np.allclose(frames[with_fix[0]].gnss_xy_m, fixes[with_fix[0]][0])
+    # a drive shorter than the run loops: time runs on, the flag says the vehicle jumped back
+    frames, looped = _frames(drive, 50, tiny_sbevs)
+    t = np.array([f.timestamp_s for f in frames])
+    assert looped and np.all(np.diff(t) > 0)
+    assert all(f.gnss_xy_m is None for f in frames[40:])  # no fixes of the place it left

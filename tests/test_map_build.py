@@ -338,3 +338,32 @@ def test_external_onnx_segmenter_goes_into_the_bundle(drive, tmp_path):
     assert m.segmenter_config["label_set"] == "cityscapes" and m.segmenter_config["model_path"] == "segmenter.onnx"
     assert "segmenter_train_frames" not in m.metrics  # not trained: the user's model
     assert (load_bundle(out).node_average() == 1).mean() > 0.05  # everything it saw was 'road'
+
+
+def test_a_prior_that_knows_no_heading_seeds_the_position_only(drive, bundle_path):
+    # a filter started from a GNSS fix: position known to metres, heading 0 with a sigma of pi.
+    # Seeded with that heading, registration searched a few degrees around 0, and a car past a
+    # corner was matched to the street before it.
+    bundle = load_bundle(bundle_path)
+    m = bundle.manifest
+    frames = split_frames([drive], resolve("tiny"))
+    d = open_drive(drive)
+    seg = OnnxSegmenter(
+        OnnxSegmenterConfig.model_validate({**m.segmenter_config, "model_path": bundle.path(m.segmenter.file)})
+    )
+    test = np.nonzero(~frames.train)[0]
+    test = test[np.abs(d.poses_map[test, 2]) > np.deg2rad(30.0)]  # past the corner: heading far from 0
+    assert len(test) >= 5
+    span = range(max(0, int(test[0]) - 5), int(test[-1]) + 1)  # a few frames before, to accumulate
+    sbev = np.stack([r for i, r in drive_sbevs(d, m.bev_spec, seg, "stereo", frames=span) if i in set(test.tolist())])
+    loc = Localizer(bundle)
+    prior = np.column_stack([d.poses_map[test, :2] + [1.5, -1.0], np.zeros(len(test))])
+    cov = np.tile(np.diag([10.0**2, 10.0**2, np.pi**2]), (len(test), 1, 1))
+    meas = loc.measure(loc.encode(sbev), 1, None, sbev, prior, cov, 3.0)
+    heading_err = np.rad2deg(np.abs(angle_diff(np.array([x.pose_map[2] for x in meas]), d.poses_map[test, 2])))
+    assert np.median(heading_err) < 5.0
+    # the same prior with a confident heading is trusted: its window stays around heading 0
+    tight = cov.copy()
+    tight[:, 2, 2] = np.deg2rad(0.5) ** 2
+    held = loc.measure(loc.encode(sbev), 1, None, sbev, prior, tight, 3.0)
+    assert np.median(np.rad2deg(np.abs([x.pose_map[2] for x in held]))) < 5.0

@@ -47,6 +47,13 @@ def _map_drive_config(length_m: float) -> SimConfig:
     return SimConfig(**WORLD, vehicle="V1", weather="clone", length_m=length_m)
 
 
+def bench_drive(cache: Path, frames: int, workers: int) -> Path:
+    """``sbev bench service``'s default drive: a car of the demo world (the demo map's), cached."""
+    return simulated_drive(
+        cache, SimConfig(**WORLD, vehicle="V2", weather="clone", start_m=100.0, frames=frames), workers, True
+    )
+
+
 def demo_map(cache: Path, preset: str, length_m: float, workers: int) -> Path:
     """The map bundle, from the cache when it is there (seconds), else simulated and trained."""
     try:

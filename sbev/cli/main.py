@@ -115,7 +115,11 @@ def bench_service_cmd(
         Path | None, typer.Option("--map", help="bundle to serve (default: the demo map, built if not cached)")
     ] = None,
     drive: Annotated[
-        Path | None, typer.Option(help="drive whose frames are sent (default: 40 simulated half-res car frames)")
+        Path | None,
+        typer.Option(
+            help="drive every session sends, of the map's world (default: a simulated car drive of the demo "
+            "world, which the demo map is of)"
+        ),
     ] = None,
     sessions: Annotated[int, typer.Option(min=1, help="concurrent S-BEV sessions")] = 16,
     frames: Annotated[int, typer.Option(min=2, help="S-BEV frames per session")] = 60,
@@ -125,11 +129,12 @@ def bench_service_cmd(
     from client.bench import bench_service
     from sbev.io import atomic_write_json
 
-    if map_path is None:
-        from sbev.cli.demo import demo_map
+    if map_path is None or drive is None:
+        from sbev.cli.demo import bench_drive, demo_map
         from sbev.evaluation.cache import default_cache_dir
 
-        map_path = demo_map(default_cache_dir(), "demo", 1000.0, 2)
+        map_path = map_path or demo_map(default_cache_dir(), "demo", 1000.0, 2)
+        drive = drive or bench_drive(default_cache_dir(), max(frames, stereo_frames) + 1, 2)
     result = bench_service(map_path, drive, sessions, frames, stereo_frames=stereo_frames)
     atomic_write_json(json_path, result)
     for r in result["scenarios"]:
@@ -139,8 +144,11 @@ def bench_service_cmd(
             f"{pace:10s} "
             f"{r['frames_per_s'] or 0:7.1f} frames/s  "
             f"p50 {r['latency_ms_p50'] or 0:7.1f} ms  p99 {r['latency_ms_p99'] or 0:7.1f} ms  "
-            f"server p50 {r['server_ms_p50'] or 0:6.1f} ms" + (f"  ERRORS {r['errors'][:1]}" if r["errors"] else "")
+            f"server p50 {r['server_ms_p50'] or 0:6.1f} ms  accepted {100 * (r['accepted_share'] or 0):3.0f} %"
+            + (f"  ERRORS {r['errors'][:1]}" if r["errors"] else "")
         )
+    if any(r["accepted_share"] is not None and r["accepted_share"] < 0.5 for r in result["scenarios"]):
+        typer.echo("warning: the filter accepted under half the measurements: is --drive of the map's world?")
     typer.echo(f"-> {json_path}")
 
 
