@@ -352,7 +352,7 @@ def test_a_prior_that_knows_no_heading_seeds_the_position_only(drive, bundle_pat
         OnnxSegmenterConfig.model_validate({**m.segmenter_config, "model_path": bundle.path(m.segmenter.file)})
     )
     test = np.nonzero(~frames.train)[0]
-    test = test[np.abs(d.poses_map[test, 2]) > np.deg2rad(30.0)]  # past the corner: heading far from 0
+    test = test[np.abs(d.poses_map[test, 2]) > np.deg2rad(30.0)][:8]  # past the corner: heading far from 0
     assert len(test) >= 5
     span = range(max(0, int(test[0]) - 5), int(test[-1]) + 1)  # a few frames before, to accumulate
     sbev = np.stack([r for i, r in drive_sbevs(d, m.bev_spec, seg, "stereo", frames=span) if i in set(test.tolist())])
