@@ -361,8 +361,11 @@ class KeyframeRefiner:
         # the heading grid reaches whole coarse steps past the window, then one fine step
         steps = np.round(np.rad2deg(win[:, 2]) / c.coarse_step_deg) * c.coarse_step_deg
         reach = np.stack([win[:, 0], win[:, 1], np.deg2rad(steps + (c.fine_step_deg if c.fine else 0.0))], axis=1)
-        off = np.abs(se2_relative(np.asarray(guesses_map, np.float64), np.asarray(poses_map, np.float64)))
-        return np.isfinite(off).all(axis=1) & np.any(off >= 0.9 * reach, axis=1)
+        poses_map = np.asarray(poses_map, np.float64)
+        found = np.isfinite(poses_map).all(axis=1)  # NaN where no keyframe was near: not at an edge
+        off = np.zeros_like(poses_map)
+        off[found] = np.abs(se2_relative(np.asarray(guesses_map, np.float64)[found], poses_map[found]))
+        return found & np.any(off >= 0.9 * reach, axis=1)
 
     def relocalize(self, raster: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, float]:
         """Without a prior worth trusting: ``raster`` registered against each keyframe in ``ids``

@@ -177,3 +177,6 @@ def test_an_optimum_at_the_window_edge_is_flagged():
     assert list(refiner.at_edge(guess, poses, None)) == [False, True, True]  # 1.5 m, and 2 + 0.5 degrees
     narrow = np.array([[0.3, 0.3, np.deg2rad(0.5)]] * 3)
     assert list(refiner.at_edge(guess, poses, narrow)) == [True, True, True]
+    # where no keyframe was near (NaN pose; a robot on the sidewalk of a car's map) nothing is at an edge
+    poses[1] = np.nan
+    assert list(refiner.at_edge(guess, poses, None)) == [False, False, True]
