@@ -151,8 +151,8 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
         "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
         "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
         "server_ms_p50": float(np.nanpercentile(srv, 50)) if len(srv) else None,
-        # frames whose S-BEV measurement the session's filter accepted: near 0 says the drive is not
-        # of the map's world, and the figures are those of lost sessions searching the whole map
+        # frames whose S-BEV measurement the session's filter accepted: low says the sessions are
+        # lost (a drive of another world, say), and the figures are those of lost sessions
         "accepted_share": float(acc.mean()) if len(acc) else None,
         "errors": errors,
     }
