@@ -390,11 +390,11 @@ class Localizer:
             b = np.nonzero(blind)[0]
 
             def guess_b(n: np.ndarray, q: np.ndarray) -> np.ndarray:
-                g = se2_relative(self.nodes_map[n], prior[b[q]])
-                g[:, 2] = self.regress(n, embeddings[b[q]])[:, 2]
+                g = guess(n, b[q])  # the prior's position in the node's frame ...
+                g[:, 2] = self.regress(n, embeddings[b[q]])[:, 2]  # ... and the regressor's heading
                 return g
 
-            window_b = lambda n, q: prior_window(self.nodes_map[n, 2], cov[b[q]], prior_sigmas)  # noqa: E731
+            window_b = lambda n, q: window(n, b[q])  # noqa: E731
             n_b, rel_b, s_b = register_candidates(
                 self.registrar, rasters[b], retrieved[b], rows_node[b], guess_b, self.register_candidates, window_b
             )
