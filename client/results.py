@@ -59,8 +59,9 @@ def error_for(status: int | str, code: str, message: str) -> ClientError:
 class Measurement:
     pose_map: np.ndarray  # (3,) x m, y m, theta rad
     node: int
-    distance: float
+    distance: float  # NaN for a direct measurement (registered from the session's prediction, not retrieved)
     accepted: bool
+    direct: bool = False
 
 
 @dataclass(frozen=True)
@@ -91,7 +92,13 @@ class Estimate:
             node=d.get("node"),
             measurement=None
             if m is None
-            else Measurement(pose(m["pose"]), int(m["node"]), float(m["distance"]), bool(m["accepted"])),
+            else Measurement(
+                pose(m["pose"]),
+                int(m["node"]),
+                float("nan") if m["distance"] is None else float(m["distance"]),
+                bool(m["accepted"]),
+                bool(m.get("direct", False)),
+            ),
             gated=bool(d["gated"]),
             map_version=int(d["map_version"]),
             timings_ms=dict(d.get("timings_ms", {})),
@@ -109,7 +116,9 @@ class Estimate:
             node=None if msg.node < 0 else int(msg.node),
             measurement=None
             if m is None
-            else Measurement(np.array([m.pose.x, m.pose.y, m.pose.theta]), int(m.node), m.distance, m.accepted),
+            else Measurement(
+                np.array([m.pose.x, m.pose.y, m.pose.theta]), int(m.node), m.distance, m.accepted, m.direct
+            ),
             gated=msg.gated,
             map_version=int(msg.map_version),
             timings_ms=dict(msg.timings_ms),

@@ -11,6 +11,7 @@ Safe to call from several threads: onnxruntime sessions and FAISS searches only 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import get_args
@@ -284,7 +285,7 @@ class Localizer:
 
     def measure(
         self,
-        embeddings: np.ndarray,
+        embeddings: np.ndarray | None,
         vote_k: int = 1,
         allowed_nodes: np.ndarray | None = None,
         rasters: np.ndarray | None = None,
@@ -292,6 +293,7 @@ class Localizer:
         prior_cov: np.ndarray | None = None,
         prior_sigmas: float = 3.0,
         direct: bool = False,
+        timings_ms: dict[str, float] | None = None,
     ) -> list[Measurement]:
         """Embeddings -> node (nearest row, or a k-NN vote over ``vote_k`` rows) -> pose. With
         registration, ``rasters`` (the S-BEVs the embeddings came from) are required, and the
@@ -301,35 +303,49 @@ class Localizer:
         heading, at most the map's window. ``direct`` (with a prior, on a map with keyframes):
         the prior is trusted to be near, so the node references are skipped and each S-BEV is
         registered straight against the keyframes near its prior (where none is near, the node
-        step runs as usual)."""
-        k = max(self.k, vote_k)
-        dist, rows = self.search(embeddings, k, allowed_nodes)
-        rows_node = np.where(rows >= 0, self.row_to_node[np.maximum(rows, 0)], -1)
-        nodes = vote_nodes(rows_node[:, :vote_k]) if vote_k > 1 else rows_node[:, 0]
-        if np.any(nodes < 0):
-            raise BevError("no map rows to search (empty prior region)")
-        n = len(embeddings)
+        step runs as usual). ``embeddings`` None: the rasters are encoded here, and only those
+        the node step needs (a direct measurement neither encodes nor searches: no candidates,
+        distance NaN), their time in ``timings_ms["encode"]`` where given."""
+        if embeddings is None and rasters is None:
+            raise BevError("measure needs the embeddings or the S-BEV rasters")
+        n = len(rasters) if embeddings is None else len(embeddings)
+        if self.registrar is not None and (rasters is None or len(rasters) != n):
+            raise BevError("registration needs the S-BEV rasters with their embeddings")
+        prior = None if prior_map is None else np.asarray(prior_map, np.float64).reshape(n, 3)
+        cov = None if prior_cov is None else np.asarray(prior_cov, np.float64).reshape(n, 3, 3)
+        glob = np.full((n, 3), np.nan)
         scores = np.full(n, np.nan)
-        is_direct = np.zeros(n, bool)
+        if self.registrar is not None and direct and prior is not None and self.refiner is not None:
+            windows = None if cov is None else prior_window(prior[:, 2], cov, prior_sigmas)
+            glob, scores = self.refiner.register(rasters, prior, windows)
+            # an optimum at the window's edge says the prior is off: the node step decides instead
+            scores[self.refiner.at_edge(prior, glob, windows)] = np.nan
+        is_direct = np.isfinite(scores)
+        todo = np.nonzero(~is_direct)[0]
+        k = max(self.k, vote_k)
+        dist = np.full((n, k), np.inf, np.float32)
+        rows_node = np.full((n, k), -1, np.int64)
+        nodes = np.full(n, -1, np.int64)
         matched = nodes.copy()  # the node whose rows (and reference) made the measurement: always among the rows
-        if self.registrar is None:
-            glob = se2_compose(self.nodes_map[nodes], self.regress(nodes, embeddings))
-        else:
-            if rasters is None or len(rasters) != n:
-                raise BevError("registration needs the S-BEV rasters with their embeddings")
-            prior = None if prior_map is None else np.asarray(prior_map, np.float64).reshape(n, 3)
-            cov = None if prior_cov is None else np.asarray(prior_cov, np.float64).reshape(n, 3, 3)
-            glob = np.full((n, 3), np.nan)
-            if direct and prior is not None and self.refiner is not None:
-                windows = None if cov is None else prior_window(prior[:, 2], cov, prior_sigmas)
-                glob, scores = self.refiner.register(rasters, prior, windows)
-                # an optimum at the window's edge says the prior is off: the node step decides instead
-                scores[self.refiner.at_edge(prior, glob, windows)] = np.nan
-            is_direct = np.isfinite(scores)
-            todo = np.nonzero(~is_direct)[0]
-            if len(todo):
+        if len(todo):
+            if embeddings is None:
+                t = time.perf_counter()
+                emb = self.encode(rasters[todo])
+                if timings_ms is not None:
+                    timings_ms["encode"] = (time.perf_counter() - t) * 1e3
+            else:
+                emb = np.asarray(embeddings)[todo]
+            d, rows = self.search(emb, k, allowed_nodes)
+            dist[todo], rows_node[todo] = d, np.where(rows >= 0, self.row_to_node[np.maximum(rows, 0)], -1)
+            nodes[todo] = vote_nodes(rows_node[todo, :vote_k]) if vote_k > 1 else rows_node[todo, 0]
+            if np.any(nodes[todo] < 0):
+                raise BevError("no map rows to search (empty prior region)")
+            matched[todo] = nodes[todo]
+            if self.registrar is None:
+                glob[todo] = se2_compose(self.nodes_map[nodes[todo]], self.regress(nodes[todo], emb))
+            else:
                 glob[todo], matched[todo], scores[todo] = self._register_nodes(
-                    embeddings[todo],
+                    emb,
                     rasters[todo],
                     nodes[todo],
                     rows_node[todo],
@@ -337,10 +353,11 @@ class Localizer:
                     None if cov is None else cov[todo],
                     prior_sigmas,
                 )
+        if self.registrar is not None:
             nodes = self.topo.assign(glob).node  # the node the pose is at (it may lie in a neighbour's cell)
         out = []
         for i in range(n):
-            own = rows_node[i] == matched[i]
+            own = (rows_node[i] >= 0) & (rows_node[i] == matched[i])
             out.append(
                 Measurement(
                     int(nodes[i]),
@@ -435,7 +452,7 @@ class Localizer:
         rasters = np.asarray(rasters)
         for r in rasters:
             self.check_raster(r)
-        return self.measure(self.encode(rasters), vote_k, allowed_nodes, rasters)
+        return self.measure(None, vote_k, allowed_nodes, rasters)
 
     def localize(self, raster: np.ndarray, vote_k: int = 1, allowed_nodes: np.ndarray | None = None) -> Measurement:
         return self.localize_batch(raster[None], vote_k, allowed_nodes)[0]

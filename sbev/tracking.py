@@ -150,15 +150,12 @@ def track_step(
         t = time.perf_counter()
         if raster is not None:
             localizer.check_raster(raster)
-        if embedding is None:
-            embedding = localizer.encode(raster[None])[0]
-        timings["encode"] = (time.perf_counter() - t) * 1e3
-        t = time.perf_counter()
+        timings["encode"] = 0.0  # a direct measurement needs no embedding: the localizer encodes only if it must
         allowed = allowed_nodes(localizer, filt, conf)
         searched = len(localizer.nodes_map) if allowed is None else len(allowed)
         seeded = conf.prior_seeded and allowed is not None
         meas = localizer.measure(
-            embedding[None],
+            None if embedding is None else embedding[None],
             conf.vote_k,
             allowed,
             None if raster is None else raster[None],
@@ -169,8 +166,9 @@ def track_step(
             seeded
             and filt.rejected_in_row == 0
             and confident(filt, conf.direct_max_sigma_m, conf.direct_max_sigma_deg),
+            timings,
         )[0]
-        timings["match_regress"] = (time.perf_counter() - t) * 1e3
+        timings["match_regress"] = (time.perf_counter() - t) * 1e3 - timings["encode"]
     if meas is not None:
         t = time.perf_counter()
         floor = conf.min_sigma_direct if meas.direct else conf.min_sigma

@@ -24,6 +24,7 @@ from sbev.bev import BevPoints, BevRasterizer, OnlineSbev
 from sbev.camera import StereoRig
 from sbev.filter import FilterError, LocalizationFilter
 from sbev.geometry import covariance_map_from_vehicle
+from sbev.localizer import Measurement
 from sbev.pipeline import FramePipeline
 from sbev.tracking import TrackConfig, measurement_covariance, track_step
 from service import images
@@ -60,6 +61,12 @@ class FrameInput:
 
 def pose_of(x: np.ndarray) -> Pose:
     return Pose(x=float(x[0]), y=float(x[1]), theta=float(x[2]))
+
+
+def measurement_out(m: Measurement, accepted: bool) -> MeasurementOut:
+    """The raw measurement on the wire: a direct one was not retrieved, so it has no distance (JSON null)."""
+    distance = m.distance if np.isfinite(m.distance) else None
+    return MeasurementOut(pose=pose_of(m.pose_map), node=m.node, distance=distance, accepted=accepted, direct=m.direct)
 
 
 class Engine:
@@ -330,9 +337,7 @@ class Engine:
             pose=pose_of(filt.x) if filt.initialised else None,
             covariance=filt.P.tolist() if filt.initialised else None,
             node=None if m is None else m.node,
-            measurement=None
-            if m is None
-            else MeasurementOut(pose=pose_of(m.pose_map), node=m.node, distance=m.distance, accepted=step.accepted),
+            measurement=None if m is None else measurement_out(m, step.accepted),
             gated=m is not None and not step.accepted,
             map_version=rt.version,
             timings_ms=timings,
@@ -365,7 +370,7 @@ class Engine:
             pose=pose_of(m.pose_map),
             covariance=cov.tolist(),
             node=m.node,
-            measurement=MeasurementOut(pose=pose_of(m.pose_map), node=m.node, distance=m.distance, accepted=True),
+            measurement=measurement_out(m, True),
             gated=False,
             map_version=rt.version,
             timings_ms=timings,

@@ -102,7 +102,13 @@ def estimate_of(out: FrameOut):
     if out.measurement is not None:
         mm = out.measurement
         est.measurement.CopyFrom(
-            m.Measurement(pose=_pose_msg(mm.pose), node=mm.node, distance=mm.distance, accepted=mm.accepted)
+            m.Measurement(
+                pose=_pose_msg(mm.pose),
+                node=mm.node,
+                distance=float("nan") if mm.distance is None else mm.distance,
+                accepted=mm.accepted,
+                direct=mm.direct,
+            )
         )
     for k, v in out.timings_ms.items():
         est.timings_ms[k] = v

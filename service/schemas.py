@@ -62,8 +62,16 @@ class LocalizeMeta(BaseModel):
 class MeasurementOut(BaseModel):
     pose: Pose
     node: int
-    distance: float
+    distance: float | None = Field(
+        description="squared L2 embedding distance to the nearest map row of the node matched; null for a "
+        "direct measurement (it was not retrieved)"
+    )
     accepted: bool
+    direct: bool = Field(
+        False,
+        description="registered straight against the keyframes near the session's prediction (a confident "
+        "filter), without the embedding search",
+    )
 
 
 class FrameOut(BaseModel):

@@ -97,6 +97,15 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
     direct = loc.measure(emb, 1, None, sbev[test], prior, cov, 3.0, direct=True)
     used = np.array([x.direct for x in direct])
     assert used.mean() > 0.8 and len(calls) == (~used).sum()  # the node step only where direct fell back
+    # given no embeddings, the localizer encodes only the rows the node step needs
+    encoded = []
+    encode = loc.encode
+    loc.encode = lambda r: encoded.append(len(r)) or encode(r)
+    lazy = loc.measure(None, 1, None, sbev[test], prior, cov, 3.0, direct=True)
+    assert sum(encoded) == (~used).sum() < len(test)
+    assert np.array_equal([x.pose_map for x in lazy], [x.pose_map for x in direct])
+    assert all(np.isnan(x.distance) and not x.candidates for x in lazy if x.direct)  # not retrieved
+    assert all(np.isfinite(x.distance) and x.candidates for x in lazy if not x.direct)
     want, scores = loc.refiner.register(sbev[test], prior, prior_window(prior[:, 2], cov, 3.0))
     assert np.allclose(np.array([x.pose_map for x in direct])[used], want[used])
     err = np.linalg.norm(np.array([x.pose_map for x in direct])[:, :2] - d.poses_map[test, :2], axis=1)

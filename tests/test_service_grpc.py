@@ -30,6 +30,7 @@ def test_stream_gives_one_estimate_per_frame_in_order(server, tiny_drive, tiny_s
         stream.close()
         assert [a.timestamp_s for a in answers] == [f.timestamp_s for f in frames]
         assert all(a.map_version == 1 and a.measurement is not None for a in answers)
+        assert all(np.isnan(a.measurement.distance) == a.measurement.direct for a in answers)
         err = np.linalg.norm(answers[-1].pose_map[:2] - drive.poses_map[14, :2])
         assert err < 3.0 and answers[-1].covariance.shape == (3, 3)
         c.close_session(s.session_id)

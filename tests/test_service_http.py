@@ -70,6 +70,9 @@ def test_session_localizes_sbev_frames_on_the_route(http, tiny_sbevs, tiny_drive
     assert set(last) >= {"pose", "covariance", "node", "measurement", "gated", "map_version", "timings_ms"}
     assert last["map_version"] == 1 and np.array(last["covariance"]).shape == (3, 3)
     assert {"decode", "encode", "match_regress", "total"} <= set(last["timings_ms"])
+    meas = [a["measurement"] for a in answers]
+    assert meas[-1]["direct"]  # a confident session registers straight from its prediction ...
+    assert all((m["distance"] is None) == m["direct"] for m in meas)  # ... not retrieved, so no distance
     est = np.array([[a["pose"]["x"], a["pose"]["y"]] for a in answers])
     err = np.linalg.norm(est - drive.poses_map[:20, :2], axis=1)
     assert np.median(err) < 3.0, err  # the filter follows the mapped drive
