@@ -17,7 +17,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from sbev.errors import SbevError
-from sbev.geometry import covariance_map_from_vehicle, wrap_angle
+from sbev.geometry import covariance_map_from_vehicle, se2_relative, wrap_angle
 
 CHI2_99 = {2: 9.210, 3: 11.345}  # chi-square 99 % quantiles by degrees of freedom
 _MAGIC = b"SBEVKF1\0"
@@ -41,12 +41,33 @@ class FilterConfig:
     # fixes arrive at the camera rate with a slowly drifting bias: they are not independent, so
     # each one counts for less than its own sigma says
     gnss_sigma_scale: float = 3.0
+    # Until an S-BEV measurement has been fused since the (re)start, one is fused only when the one
+    # before it, dead-reckoned to its time, agrees within these (0 m: off). A filter started from a
+    # fix takes whatever comes first, and the first S-BEVs of a drive are sparse (accumulation has
+    # just begun): one matched 10 m along a straight, and the filter, tight on it, then seeded every
+    # registration there (fog, KITTI 00: the first 13 frames 10 m off).
+    consensus_m: float = 1.0
+    consensus_deg: float = 2.0
+    consensus_gap_s: float = 2.0  # a held measurement older than this is dropped, not compared
 
 
 def _finite(name: str, *values) -> None:
     for v in values:
         if not np.all(np.isfinite(np.asarray(v, dtype=np.float64))):
             raise FilterError(f"{name}: NaN or infinite value")
+
+
+def _unicycle(pose: np.ndarray, speed_mps: float, yaw_rate_radps: float, dt: float) -> tuple[np.ndarray, float]:
+    """``pose`` (3,) moved for ``dt`` s at these velocities (mid-point heading); and that heading."""
+    mid = pose[2] + 0.5 * yaw_rate_radps * dt
+    moved = np.array(
+        [
+            pose[0] + speed_mps * dt * np.cos(mid),
+            pose[1] + speed_mps * dt * np.sin(mid),
+            wrap_angle(pose[2] + yaw_rate_radps * dt),
+        ]
+    )
+    return moved, mid
 
 
 def _residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
@@ -69,6 +90,9 @@ class LocalizationFilter:
         self.rejected_in_row = 0  # S-BEV measurements gated out since the last accepted one
         self.gnss_rejected_in_row = 0
         self.resets = 0
+        self.anchored = False  # an S-BEV measurement fused since the (re)start
+        self.held: np.ndarray | None = None  # the S-BEV measurement waiting for one to agree, dead-reckoned
+        self.held_t_s: float | None = None  # when it was measured
 
     @property
     def x(self) -> np.ndarray:
@@ -95,6 +119,7 @@ class LocalizationFilter:
         self._ekf.x[2, 0] = wrap_angle(self._ekf.x[2, 0])
         self._ekf.P = np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
         self.initialised = True
+        self.anchored, self.held, self.held_t_s = False, None, None
 
     def initialise(self, pose_map: np.ndarray, sigma_xy_m: float, sigma_theta_rad: float) -> None:
         """Start from a known pose (a client's initial pose, or a GNSS fix with heading unknown)."""
@@ -110,15 +135,10 @@ class LocalizationFilter:
         if not self.initialised or dt == 0.0:
             return
         c = self.config
-        x, y, th = self._ekf.x.ravel()
-        mid = th + 0.5 * yaw_rate_radps * dt
-        self._ekf.x = np.array(
-            [
-                [x + speed_mps * dt * np.cos(mid)],
-                [y + speed_mps * dt * np.sin(mid)],
-                [wrap_angle(th + yaw_rate_radps * dt)],
-            ]
-        )
+        if self.held is not None:
+            self.held = _unicycle(self.held, speed_mps, yaw_rate_radps, dt)[0]
+        moved, mid = _unicycle(self._ekf.x.ravel(), speed_mps, yaw_rate_radps, dt)
+        self._ekf.x = moved.reshape(3, 1)
         F = np.array(
             [[1.0, 0.0, -speed_mps * dt * np.sin(mid)], [0.0, 1.0, speed_mps * dt * np.cos(mid)], [0.0, 0.0, 1.0]]
         )
@@ -152,9 +172,22 @@ class LocalizationFilter:
         R = covariance_map_from_vehicle(pose_map[2], cov_vehicle)
         if not self.initialised:
             self._init(pose_map, self.config.init_sigma_xy_m, self.config.init_sigma_theta_rad)
+        if not self.anchored and self.config.consensus_m > 0 and not self._agrees_with_held(t_s, pose_map):
+            self.held, self.held_t_s = pose_map.copy(), float(t_s)  # not fused, not rejected: it waits
+            return False
         accepted = self._gated_update(pose_map, np.eye(3), R)
         self.rejected_in_row = 0 if accepted else self.rejected_in_row + 1
+        if accepted:
+            self.anchored, self.held, self.held_t_s = True, None, None
         return accepted
+
+    def _agrees_with_held(self, t_s: float, pose_map: np.ndarray) -> bool:
+        """The held measurement, dead-reckoned to now, is within the consensus of ``pose_map``."""
+        c = self.config
+        if self.held is None or self.held_t_s is None or t_s - self.held_t_s > c.consensus_gap_s:
+            return False
+        d = se2_relative(self.held, pose_map)
+        return bool(np.all(np.abs(d[:2]) <= c.consensus_m) and abs(d[2]) <= np.deg2rad(c.consensus_deg))
 
     def update_gnss(self, t_s: float, xy_m: np.ndarray, sigma_m: float) -> bool:
         xy_m = np.asarray(xy_m, dtype=np.float64)
@@ -187,6 +220,9 @@ class LocalizationFilter:
                 "rejected_in_row": self.rejected_in_row,
                 "gnss_rejected_in_row": self.gnss_rejected_in_row,
                 "resets": self.resets,
+                "anchored": self.anchored,
+                "held": None if self.held is None else self.held.tolist(),
+                "held_t_s": self.held_t_s,
                 "config": {k: v for k, v in self.config.__dict__.items() if k != "gate_chi2"},
                 "gate_chi2": {str(k): v for k, v in self.config.gate_chi2.items()},
             }
@@ -218,6 +254,9 @@ class LocalizationFilter:
         f.rejected_in_row = int(head.get("rejected_in_row", 0))
         f.gnss_rejected_in_row = int(head.get("gnss_rejected_in_row", 0))
         f.resets = int(head.get("resets", 0))
+        f.anchored = bool(head.get("anchored", f.initialised))  # states saved before consensus: as they ran
+        f.held = None if head.get("held") is None else np.array(head["held"], np.float64)
+        f.held_t_s = head.get("held_t_s")
         f._ekf.x = arrays[:3].reshape(3, 1).copy()
         f._ekf.P = arrays[3:].reshape(3, 3).copy()
         return f

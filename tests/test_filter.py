@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sbev.filter import FilterError, LocalizationFilter
+from sbev.filter import FilterConfig, FilterError, LocalizationFilter
 
 COV = np.diag([0.3**2, 0.1**2, np.deg2rad(1.0) ** 2])
 
@@ -67,7 +67,16 @@ def test_serialisation_round_trips_exactly():
         f.update_pose(t[k], truth[k] + 0.1, COV)
     g = LocalizationFilter.from_bytes(f.to_bytes())
     assert np.array_equal(g.x, f.x) and np.array_equal(g.P, f.P)
-    counters = ("t_s", "updates", "rejected", "rejected_in_row", "gnss_rejected_in_row", "resets", "initialised")
+    counters = (
+        "t_s",
+        "updates",
+        "rejected",
+        "rejected_in_row",
+        "gnss_rejected_in_row",
+        "resets",
+        "initialised",
+        "anchored",
+    )
     assert [getattr(g, c) for c in counters] == [getattr(f, c) for c in counters]
     f.predict(2.0, 10.0, 0.0)
     g.predict(2.0, 10.0, 0.0)
@@ -94,8 +103,10 @@ def test_bad_input_is_refused_and_changes_nothing():
 def test_a_state_gnss_keeps_contradicting_is_restarted_from_the_fix():
     truth, t = drive(60)
     f = LocalizationFilter()
-    f.update_pose(t[0], truth[0] + [25.0, 0.0, 0.0], COV)  # a wrong first measurement, taken as truth
-    for k in range(1, 60):
+    f.update_pose(t[0], truth[0] + [25.0, 0.0, 0.0], COV)  # two wrong first measurements that agree ...
+    f.predict(t[1], 10.0, 0.02)
+    assert f.update_pose(t[1], truth[1] + [25.0, 0.0, 0.0], COV)  # ... are taken as truth
+    for k in range(2, 60):
         f.predict(t[k], 10.0, 0.02)
         f.update_gnss(t[k], truth[k, :2], 1.5)
     assert f.resets >= 1 and f.rejected >= f.config.gnss_reset_after
@@ -139,3 +150,33 @@ def test_a_lost_filter_retries_the_whole_map_periodically_and_its_gate_in_betwee
             searched[name].append(lost(f, conf))
     assert [k for k, g in enumerate(searched["every"]) if g] == [10, 15, 20]
     assert [k for k, g in enumerate(searched["always"]) if g] == list(range(10, 25))
+
+
+def test_a_first_measurement_is_fused_only_once_the_next_agrees_with_it():
+    truth, t = drive(30)
+    f = LocalizationFilter()
+    f.update_gnss(t[0], truth[0, :2], 1.5)
+    aliased = truth[0] + [10.0, 0.0, 0.0]  # a sparse first S-BEV matched 10 m along the road
+    assert not f.update_pose(t[0], aliased, COV) and f.rejected == 0 and not f.anchored  # held, not rejected
+    for k in range(1, 4):
+        f.predict(t[k], 10.0, 0.02)
+        got = f.update_pose(t[k], truth[k], COV)
+        assert got == (k >= 2)  # frame 1 disagrees with the held one; frame 2 agrees with frame 1
+    assert f.anchored and np.hypot(*(f.x[:2] - truth[3, :2])) < 0.5
+    # once anchored, measurements go straight to the gate; a restart from a fix asks again
+    f.predict(t[4], 10.0, 0.02)
+    assert f.update_pose(t[4], truth[4], COV)
+    f._init(np.array([*truth[4, :2], truth[4, 2]]), 10.0, 0.5)
+    assert not f.anchored and not f.update_pose(t[4], truth[4], COV)
+    # the held measurement survives serialisation (the service keeps the filter in Redis) ...
+    g = LocalizationFilter.from_bytes(f.to_bytes())
+    assert np.array_equal(g.held, f.held) and g.held_t_s == f.held_t_s and not g.anchored
+    # ... is dead-reckoned with the state, and ages out
+    for h in (f, g):
+        h.predict(t[5], 10.0, 0.02)
+    assert np.array_equal(g.held, f.held) and f.update_pose(t[5], truth[5], COV)
+    late = LocalizationFilter.from_bytes(g.to_bytes())
+    late.predict(t[5] + 5.0, 0.0, 0.0)
+    assert not late.update_pose(t[5] + 5.0, truth[5], COV)  # held 5 s ago: dropped, not compared
+    off = LocalizationFilter(FilterConfig(consensus_m=0.0))
+    assert off.update_pose(t[0], aliased, COV)  # consensus off: the first measurement is fused
