@@ -326,7 +326,7 @@ class Localizer:
         dist = np.full((n, k), np.inf, np.float32)
         rows_node = np.full((n, k), -1, np.int64)
         nodes = np.full(n, -1, np.int64)
-        matched = nodes.copy()  # the node whose rows (and reference) made the measurement: always among the rows
+        matched = nodes.copy()  # the node whose rows (and reference) made the measurement; -1 where direct (none)
         if len(todo):
             if embeddings is None:
                 t = time.perf_counter()
