@@ -55,6 +55,20 @@ def test_known_motions_are_recovered_from_a_guess_metres_off(seed):
     assert np.rad2deg(e[:, 2].max()) < 0.5
 
 
+def test_lane_markings_alone_fix_heading_and_lateral_offset():
+    # a highway with road from edge to edge: only the painted lines say where the lane is and
+    # which way it runs (merged with road, they said nothing: heading and offset were arbitrary)
+    ids = {n: i for i, n in enumerate(NAMES)}
+    ref = np.full((SPEC.size_px, SPEC.size_px), ids["road"], np.uint8)
+    for c in (40, 86):
+        ref[:, c : c + 1] = ids["lane_marking"]
+    reg = Registrar(ref[None], SPEC, NAMES, RegisterConfig(search_x_m=1.0, search_y_m=1.5))
+    for rel in ([0.0, 0.6, np.deg2rad(2.5)], [0.0, -0.8, np.deg2rad(-3.0)]):
+        out = reg.register(seen_from(ref, np.array(rel)), 0, np.zeros(3))
+        assert abs(out.pose_rel[1] - rel[1]) < 0.3
+        assert np.rad2deg(abs(angle_diff(out.pose_rel[2], rel[2]))) < 0.6
+
+
 def test_the_true_pose_beats_a_wrong_node():
     a, b = street(3), street(4)
     reg = Registrar(np.stack([a, b]), SPEC, NAMES, RegisterConfig())
