@@ -29,8 +29,8 @@ from sbev.geometry import angle_diff, se2_compose, se2_relative
 
 # class id -> group (0 = not scored). Classes a segmenter confuses in bad weather share a group;
 # few groups keep the FFTs few. Lane markings have their own: they are the long thin lines that fix
-# heading and lateral offset (merged with road, a highway's other lane drifted several degrees; from
-# the truth, night's heading MAE fell 0.67 -> 0.37 deg with them apart).
+# heading and lateral offset, and merged with road they counted for nothing (registered from the
+# truth, KITTI 00 night: heading MAE 0.67 deg merged, 0.37 apart).
 _GROUPS_BY_NAME = {
     "road": 1,
     "lane_marking": 6,
