@@ -50,6 +50,7 @@ class Measurement:
     candidates: tuple[tuple[int, float], ...]  # (node, distance) of the k nearest rows searched
     score: float | None = None  # registration agreement (fine_pose="register"), else None
     direct: bool = False  # registered straight against keyframes from a trusted prior (no node step)
+    spread_long_m: float = float("nan")  # the keyframe registration's spread along the road (NaN: none)
 
 
 def vote_nodes(rows_node: np.ndarray) -> np.ndarray:
@@ -314,10 +315,10 @@ class Localizer:
         prior = None if prior_map is None else np.asarray(prior_map, np.float64).reshape(n, 3)
         cov = None if prior_cov is None else np.asarray(prior_cov, np.float64).reshape(n, 3, 3)
         glob = np.full((n, 3), np.nan)
-        scores = np.full(n, np.nan)
+        scores, spreads = np.full(n, np.nan), np.full(n, np.nan)
         if self.registrar is not None and direct and prior is not None and self.refiner is not None:
             windows = None if cov is None else prior_window(prior[:, 2], cov, prior_sigmas)
-            glob, scores = self.refiner.register(rasters, prior, windows)
+            glob, scores, spreads = self.refiner.register(rasters, prior, windows)
             # an optimum at the window's edge says the prior is off: the node step decides instead
             scores[self.refiner.at_edge(prior, glob, windows)] = np.nan
         is_direct = np.isfinite(scores)
@@ -344,7 +345,7 @@ class Localizer:
             if self.registrar is None:
                 glob[todo] = se2_compose(self.nodes_map[nodes[todo]], self.regress(nodes[todo], emb))
             else:
-                glob[todo], matched[todo], scores[todo] = self._register_nodes(
+                glob[todo], matched[todo], scores[todo], spreads[todo] = self._register_nodes(
                     emb,
                     rasters[todo],
                     nodes[todo],
@@ -367,6 +368,7 @@ class Localizer:
                     tuple((int(n), float(d)) for n, d in zip(rows_node[i], dist[i], strict=True) if n >= 0),
                     None if self.registrar is None else float(scores[i]),
                     bool(is_direct[i]),
+                    float(spreads[i]),
                 )
             )
         return out
@@ -380,9 +382,10 @@ class Localizer:
         prior: np.ndarray | None,
         cov: np.ndarray | None,
         prior_sigmas: float,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Registration's first step (node references, from the prior or the regressor) and its
-        second (keyframes): poses (N, 3) in the map frame, the nodes registered against, scores."""
+        second (keyframes): poses (N, 3) in the map frame, the nodes registered against, scores,
+        and the keyframe step's spreads along the road (NaN where it did not run or relocalized)."""
         window = None
         if prior is not None:
             guess = lambda n, q: se2_relative(self.nodes_map[n], prior[q])  # noqa: E731
@@ -418,17 +421,19 @@ class Localizer:
             better = np.asarray(s_b, np.float64) > scores[b]
             nodes[b[better]], rel[b[better]], scores[b[better]] = n_b[better], rel_b[better], np.asarray(s_b)[better]
         glob = se2_compose(self.nodes_map[nodes], rel)
+        spreads = np.full(len(nodes), np.nan)
         if self.refiner is None:
-            return glob, nodes, scores
+            return glob, nodes, scores, spreads
         if prior is None:  # nothing to trust but the node step's node: relocalize over its keyframes
             kf_glob, kf_scores = relocalize_after_node_step(
                 self.refiner, self.topo, self._keyframes_of_node, rasters, glob
             )
+            kf_spreads = np.full(len(nodes), np.nan)
         else:
-            kf_glob, kf_scores = self.refiner.register(rasters, glob)
+            kf_glob, kf_scores, kf_spreads = self.refiner.register(rasters, glob)
         found = np.isfinite(kf_scores)
-        glob[found], scores[found] = kf_glob[found], kf_scores[found]
-        return glob, nodes, scores
+        glob[found], scores[found], spreads[found] = kf_glob[found], kf_scores[found], kf_spreads[found]
+        return glob, nodes, scores, spreads
 
     def fine_given_node(
         self, nodes: np.ndarray, embeddings: np.ndarray, rasters: np.ndarray | None = None

@@ -16,7 +16,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -97,6 +97,7 @@ class FinePoseConfig(BaseModel):
 class Registration:
     pose_rel: np.ndarray  # (3,) vehicle in the node's frame
     score: float  # agreement at the optimum, in full-resolution cells (higher is better)
+    spread_x_m: float  # how far along the reference's x the agreement stays near its peak (std, m)
 
 
 def class_groups(class_names: tuple[str, ...]) -> np.ndarray:
@@ -157,21 +158,37 @@ class _Level:
         return sfft.irfft2(spec, s=(self.pad, self.pad), workers=1)
 
 
-def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float, float, float]:
+def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float, float, float, np.ndarray]:
     """Peak of ``score`` over the shifts ``rows`` x ``cols`` (signed cells), refined to a
-    fraction of a cell by a parabola through the peak and its neighbours."""
+    fraction of a cell by a parabola through the peak and its neighbours; and the best score
+    of each row shift (len(rows),)."""
     pad = score.shape[0]
     window = score[np.ix_(rows % pad, cols % pad)]
     i, j = np.unravel_index(int(np.argmax(window)), window.shape)
     r, c = int(rows[i]), int(cols[j])
     at = lambda dr, dc: float(score[(r + dr) % pad, (c + dc) % pad])  # noqa: E731
-    return float(window[i, j]), r + _vertex(at(-1, 0), at(0, 0), at(1, 0)), c + _vertex(at(0, -1), at(0, 0), at(0, 1))
+    dr, dc = _vertex(at(-1, 0), at(0, 0), at(1, 0)), _vertex(at(0, -1), at(0, 0), at(0, 1))
+    return float(window[i, j]), r + dr, c + dc, window.max(axis=1)
+
+
+def spread(profile: np.ndarray, step_m: float, temperature: float) -> float:
+    """Standard deviation (m) of the shift, each of ``profile``'s shifts (``step_m`` apart)
+    weighted exp((score - peak) / (temperature * |peak|)): near 0 for a sharp peak, a third of
+    the window for a flat one."""
+    peak = float(profile.max())
+    w = np.exp((profile - peak) / (temperature * max(abs(peak), 1e-9)))
+    at = np.arange(len(profile)) * step_m
+    mean = float(w @ at / w.sum())
+    return float(np.sqrt(w @ (at - mean) ** 2 / w.sum()))
 
 
 class Registrar:
     """Registers S-BEVs against a fixed set of reference rasters (one per node)."""
 
     FINE_WINDOW = 2  # full-resolution cells searched around the coarse optimum
+    # for the spread along x: a shift whose agreement is this share of the peak's below it counts
+    # e times less likely. Not in RegisterConfig: it changes no map, and a map's cache key is its config
+    SPREAD_TEMPERATURE = 0.01
 
     def __init__(
         self,
@@ -240,19 +257,19 @@ class Registrar:
             for n, g, w in zip(nodes, guesses_rel, windows, strict=True)
         ]
         i = int(np.argmax([c[0] for c in coarse]))
-        score, r, col, theta = coarse[i]
+        score, r, col, theta, spread_x_m = coarse[i]
         if self.conf.fine:
             score, r, col, theta = self._fine(q_groups, int(nodes[i]), r, col, theta)
         m = self.spec.m_per_px
         # translation t (m) shows as a shift of (drow, dcol) = -(t_x, t_y) / m_per_px
-        return i, Registration(np.array([-r * m, -col * m, theta]), float(score))
+        return i, Registration(np.array([-r * m, -col * m, theta]), float(score), spread_x_m)
 
     def _coarse(
         self, q_groups: np.ndarray, node: int, guess: np.ndarray, half: tuple[float, ...] | None = None
-    ) -> tuple[float, float, float, float]:
-        """(score in full-resolution cells, row and column shift in full cells, heading) of the
-        best coarse alignment. The query is pre-shifted to the guess (whole coarse cells) and the
-        search runs around zero."""
+    ) -> tuple[float, float, float, float, float]:
+        """(score in full-resolution cells, row and column shift in full cells, heading, spread
+        along x in m) of the best coarse alignment. The query is pre-shifted to the guess (whole
+        coarse cells) and the search runs around zero."""
         c, spec = self.conf, self.spec
         m, f = spec.m_per_px, c.coarse_factor
         level = self._levels(node)[0]
@@ -265,20 +282,20 @@ class Registrar:
         half_r = min(int(np.ceil(hx / (m * f))), self._reach_c - 1)
         half_c = min(int(np.ceil(hy / (m * f))), self._reach_c - 1)
         rows, cols = np.arange(-half_r, half_r + 1), np.arange(-half_c, half_c + 1)
-        best = (float("-inf"), 0.0, 0.0, float(guess[2]), 0)
+        best = (float("-inf"), 0.0, 0.0, float(guess[2]), 0, np.zeros(1))
         steps = int(round(h_deg / c.coarse_step_deg))
         thetas = float(guess[2]) + np.deg2rad(c.coarse_step_deg) * np.arange(-steps, steps + 1)
         scores = []
         for k, theta in enumerate(thetas):
             q = _channels(_move(q_groups, spec, float(theta), (pre[0] * f, pre[1] * f)), self._table, f)
-            s, r, col = _peak(level.scores(q), rows, cols)
+            s, r, col, profile = _peak(level.scores(q), rows, cols)
             scores.append(s)
             if s > best[0]:
-                best = (s, pre[0] + r, pre[1] + col, float(theta), k)
-        score, r_c, c_c, theta, k = best
+                best = (s, pre[0] + r, pre[1] + col, float(theta), k, profile)
+        score, r_c, c_c, theta, k, profile = best
         if 0 < k < len(thetas) - 1:
             theta += _vertex(*scores[k - 1 : k + 2]) * np.deg2rad(c.coarse_step_deg)
-        return score * f * f, r_c * f, c_c * f, theta
+        return score * f * f, r_c * f, c_c * f, theta, spread(profile, m * f, self.SPREAD_TEMPERATURE)
 
     def _fine(
         self, q_groups: np.ndarray, node: int, r: float, col: float, theta: float
@@ -291,7 +308,7 @@ class Registrar:
         found = []
         for dt in (-step, 0.0, step):
             th = theta + np.deg2rad(dt)
-            s, dr, dc = _peak(level.scores(_channels(_move(q_groups, self.spec, th, pre), self._table, 1)), w, w)
+            s, dr, dc, _ = _peak(level.scores(_channels(_move(q_groups, self.spec, th, pre), self._table, 1)), w, w)
             found.append((s, pre[0] + dr, pre[1] + dc, th))
         scores = [x[0] for x in found]
         i = int(np.argmax(scores))
@@ -299,6 +316,12 @@ class Registrar:
         if i == 1:
             theta += _vertex(*scores) * np.deg2rad(step)
         return score, r, col, theta
+
+
+class KeyframeFit(NamedTuple):
+    poses_map: np.ndarray  # (N, 3)
+    scores: np.ndarray  # (N,) agreement
+    spreads_long_m: np.ndarray  # (N,) the registration's spread along the keyframe's x (its heading)
 
 
 class KeyframeRefiner:
@@ -333,21 +356,20 @@ class KeyframeRefiner:
 
     def register(
         self, rasters: np.ndarray, poses_map: np.ndarray, half_windows: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> KeyframeFit:
         """Each raster registered against the keyframes nearest its guess in ``poses_map`` (N, 3),
         within ``half_windows`` (N, 3: x m, y m, heading rad; never wider than the config's) where
-        given: poses (N, 3) in the map frame and agreement scores (N,), both NaN where no
-        keyframe is near."""
+        given; NaN where no keyframe is near."""
         out = np.full((len(rasters), 3), np.nan)
-        scores = np.full(len(rasters), np.nan)
+        scores, spreads = np.full(len(rasters), np.nan), np.full(len(rasters), np.nan)
         wins = self._windows(half_windows, len(rasters))
         for i, (raster, pose) in enumerate(zip(rasters, np.asarray(poses_map, np.float64), strict=True)):
             ids = self.near(pose)
             if len(ids):
                 kf = self.poses_map[ids]
                 j, r = self._registrar.register_best(raster, ids, se2_relative(kf, pose[None]), [wins[i]] * len(ids))
-                out[i], scores[i] = se2_compose(kf[j], r.pose_rel), r.score
-        return out, scores
+                out[i], scores[i], spreads[i] = se2_compose(kf[j], r.pose_rel), r.score, r.spread_x_m
+        return KeyframeFit(out, scores, spreads)
 
     def _windows(self, half_windows: np.ndarray | None, n: int) -> np.ndarray:
         """(n, 3) half-windows of the near step: those given, never wider than its own."""
@@ -383,5 +405,5 @@ class KeyframeRefiner:
     def refine(self, rasters: np.ndarray, poses_map: np.ndarray) -> np.ndarray:
         """Poses (N, 3) in the map frame, each registered against its nearest keyframes from
         ``poses_map`` (N, 3); where none is near, the pose given."""
-        out, scores = self.register(rasters, poses_map)
-        return np.where(np.isfinite(scores)[:, None], out, poses_map)
+        fit = self.register(rasters, poses_map)
+        return np.where(np.isfinite(fit.scores)[:, None], fit.poses_map, poses_map)

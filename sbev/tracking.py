@@ -67,6 +67,14 @@ class TrackConfig(BaseModel):
         "registration seeded by the filter is not independent of it. With a 1 m floor one wrong first "
         "measurement (10 m along the road, at night) collapsed the filter onto itself",
     )
+    spread_sigma_scale: float = Field(
+        3.0,
+        ge=0.0,
+        description="a direct measurement's longitudinal sigma is this many times its registration's spread "
+        "along the road (never below min_sigma_direct), not the map's (0: the map's, floored). The map's is "
+        "fitted on frames relocalized without a prior: on a highway whose stretches look alike, metres (11.7 m); "
+        "a registration near a confident prior errs only within its window, and its spread says how much",
+    )
     use_gnss: bool = True
     use_sbev: bool = True
 
@@ -98,12 +106,17 @@ def lost(filt: LocalizationFilter, conf: TrackConfig) -> bool:
     return extra >= 0 and extra % conf.lost_global_every == 0
 
 
-def measurement_covariance(cov_vehicle: np.ndarray, min_sigma: tuple[float, float, float]) -> np.ndarray:
+def measurement_covariance(
+    cov_vehicle: np.ndarray, min_sigma: tuple[float, float, float], long_sigma_m: float | None = None
+) -> np.ndarray:
     """``cov_vehicle`` (3, 3; long, lat, heading) with each sigma raised to at least ``min_sigma``
-    (m, m, deg); correlations kept."""
+    (m, m, deg); with ``long_sigma_m``, the longitudinal sigma is that instead (never below its
+    floor); correlations kept."""
     floor = np.array([min_sigma[0], min_sigma[1], np.deg2rad(min_sigma[2])])
     sigma = np.sqrt(np.maximum(np.diag(cov_vehicle), 1e-18))
     scale = np.maximum(floor / sigma, 1.0)
+    if long_sigma_m is not None:
+        scale[0] = max(long_sigma_m, floor[0]) / sigma[0]
     return cov_vehicle * np.outer(scale, scale)
 
 
@@ -172,7 +185,11 @@ def track_step(
     if meas is not None:
         t = time.perf_counter()
         floor = conf.min_sigma_direct if meas.direct else conf.min_sigma
-        accepted = filt.update_pose(t_s, meas.pose_map, measurement_covariance(localizer.covariance_vehicle, floor))
+        long_sigma = None
+        if meas.direct and conf.spread_sigma_scale > 0 and np.isfinite(meas.spread_long_m):
+            long_sigma = conf.spread_sigma_scale * meas.spread_long_m
+        cov = measurement_covariance(localizer.covariance_vehicle, floor, long_sigma)
+        accepted = filt.update_pose(t_s, meas.pose_map, cov)
         timings["filter_update"] = (time.perf_counter() - t) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return StepResult(meas, accepted, searched, filt.x, filt.P, timings)

@@ -134,6 +134,32 @@ def test_the_measurement_covariance_floor_raises_small_sigmas_and_keeps_correlat
     corr = lambda c: c[0, 1] / np.sqrt(c[0, 0] * c[1, 1])  # noqa: E731
     assert np.isclose(corr(out), corr(cov))
     assert np.all(np.linalg.eigvalsh(out) > 0)
+    wide = cov.copy()
+    wide[0, 0] = 12.0**2  # a map fitted on relocalizations: metres along the road
+    for given, want in [(1.5, 1.5), (0.2, 1.0), (20.0, 20.0)]:  # replaced, never below the floor
+        out = measurement_covariance(wide, (1.0, 0.3, 1.0), long_sigma_m=given)
+        assert np.isclose(np.sqrt(out[0, 0]), want) and np.isclose(corr(out), corr(wide))
+
+
+def test_a_direct_measurement_counts_as_much_as_its_registration_spread_says():
+    from types import SimpleNamespace
+
+    from sbev.localizer import Measurement
+    from sbev.tracking import TrackConfig, track_step
+
+    localizer = SimpleNamespace(covariance_vehicle=np.diag([12.0**2, 0.1**2, np.deg2rad(0.5) ** 2]))
+
+    def pulled(spread_m: float, direct: bool = True, **conf) -> float:
+        f = LocalizationFilter(FilterConfig(consensus_m=0.0))  # fused at once, not held for a second
+        f.initialise(np.zeros(3), 1.0, 0.05)
+        ahead = np.array([1.0, 0.0, 0.0])  # a measurement 1 m along the road
+        m = Measurement(-1, ahead, ahead, float("nan"), (), 1.0, direct, spread_m)
+        track_step(localizer, f, TrackConfig(**conf), 0.0, 0.0, 0.0, measurement=m)
+        return float(f.x[0])
+
+    sharp, flat, off = pulled(0.1), pulled(1.0), pulled(0.1, spread_sigma_scale=0.0)
+    assert sharp > 0.4 and 0.05 < flat < sharp - 0.2  # sigma 1 m (the floor), then 3 m
+    assert off < 0.02 and pulled(0.1, direct=False) < 0.02  # the map's 12 m: hardly moved
 
 
 def test_a_lost_filter_retries_the_whole_map_periodically_and_its_gate_in_between():

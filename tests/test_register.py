@@ -10,7 +10,7 @@ from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_compose
 from sbev.labels import SBEV_CLASSES
 from sbev.localizer import prior_window
-from sbev.register import KeyframeConfig, KeyframeRefiner, RegisterConfig, Registrar
+from sbev.register import KeyframeConfig, KeyframeRefiner, RegisterConfig, Registrar, spread
 
 SPEC = BevSpec(size_px=128, m_per_px=0.25)
 NAMES = SBEV_CLASSES.names
@@ -67,6 +67,31 @@ def test_lane_markings_alone_fix_heading_and_lateral_offset():
         out = reg.register(seen_from(ref, np.array(rel)), 0, np.zeros(3))
         assert abs(out.pose_rel[1] - rel[1]) < 0.3
         assert np.rad2deg(abs(angle_diff(out.pose_rel[2], rel[2]))) < 0.6
+
+
+def test_the_spread_along_x_says_whether_the_view_pins_the_position_along_the_road():
+    # continuous lane lines look the same however far along the road they are seen; a street
+    # with poles and buildings does not
+    ids = {n: i for i, n in enumerate(NAMES)}
+    plain = np.full((SPEC.size_px, SPEC.size_px), ids["road"], np.uint8)
+    for c in (40, 86):
+        plain[:, c : c + 1] = ids["lane_marking"]
+    conf = RegisterConfig(search_x_m=1.5, search_y_m=1.0)
+    rel = np.array([0.4, 0.2, 0.0])
+    along_plain = Registrar(plain[None], SPEC, NAMES, conf).register(seen_from(plain, rel), 0, np.zeros(3))
+    streets = [street(s) for s in (0, 1, 2)]
+    along_street = [Registrar(r[None], SPEC, NAMES, conf).register(seen_from(r, rel), 0, np.zeros(3)) for r in streets]
+    # (the plain road's profile is not quite flat: a shifted view overlaps the reference less)
+    assert along_plain.spread_x_m > 2 * max(r.spread_x_m for r in along_street)
+    assert max(r.spread_x_m for r in along_street) < 0.25
+    assert all(abs(r.pose_rel[0] - rel[0]) < 0.3 for r in along_street)
+
+
+def test_spread_of_a_profile():
+    flat, sharp = np.full(9, 100.0), np.array([10.0, 20, 40, 70, 100, 70, 40, 20, 10])
+    assert spread(flat, 0.5, 0.01) == pytest.approx(0.5 * np.sqrt((81 - 1) / 12))  # uniform over 9 shifts
+    assert spread(sharp, 0.5, 0.01) < 1e-6
+    assert 0.1 < spread(sharp, 0.5, 1.0) < spread(flat, 0.5, 1.0)  # a warmer temperature counts the shoulders
 
 
 def test_the_true_pose_beats_a_wrong_node():
@@ -175,11 +200,11 @@ def test_keyframe_registration_keeps_to_the_windows_it_is_given():
     query = seen_from(ref, np.array([1.2, 0.0, np.deg2rad(3.0)]))
     start = np.zeros((1, 3))
     # a heading window of 0.5 degrees holds the answer near the guess even on a map that relocalizes at 4
-    pose, score = refiner.register(query[None], start, np.array([[1.5, 1.0, np.deg2rad(0.5)]]))
+    pose, score, _ = refiner.register(query[None], start, np.array([[1.5, 1.0, np.deg2rad(0.5)]]))
     assert np.isfinite(score[0]) and abs(np.rad2deg(pose[0, 2])) <= 0.5 + 0.5 + 0.25
-    pose, _ = refiner.register(query[None], start)  # the near step's own 1.5 degrees: two 1-degree steps
+    pose, _, _ = refiner.register(query[None], start)  # the near step's own 1.5 degrees: two 1-degree steps
     assert abs(np.rad2deg(pose[0, 2])) <= 2.0 + 0.5 + 0.25
-    far, score = refiner.register(query[None], np.array([[40.0, 0.0, 0.0]]))
+    far, score, _ = refiner.register(query[None], np.array([[40.0, 0.0, 0.0]]))
     assert np.isnan(score[0]) and np.isnan(far).all()
 
 
