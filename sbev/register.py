@@ -173,8 +173,8 @@ def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float,
 
 def spread(profile: np.ndarray, step_m: float, temperature: float) -> float:
     """Standard deviation (m) of the shift, each of ``profile``'s shifts (``step_m`` apart)
-    weighted exp((score - peak) / (temperature * |peak|)): near 0 for a sharp peak, a third of
-    the window for a flat one."""
+    weighted exp((score - peak) / (temperature * |peak|)): near 0 for a sharp peak, 0.29 of
+    the window's width for a flat one (uniform)."""
     peak = float(profile.max())
     w = np.exp((profile - peak) / (temperature * max(abs(peak), 1e-9)))
     at = np.arange(len(profile)) * step_m
