@@ -50,7 +50,7 @@ class Measurement:
     candidates: tuple[tuple[int, float], ...]  # (node, distance) of the k nearest rows searched
     score: float | None = None  # registration agreement (fine_pose="register"), else None
     direct: bool = False  # registered straight against keyframes from a trusted prior (no node step)
-    spread_long_m: float = float("nan")  # the keyframe registration's spread along the road (NaN: none)
+    spread_long_m: float = float("nan")  # a direct registration's spread along the road (NaN: not direct)
 
 
 def vote_nodes(rows_node: np.ndarray) -> np.ndarray:
@@ -322,6 +322,7 @@ class Localizer:
             # an optimum at the window's edge says the prior is off: the node step decides instead
             scores[self.refiner.at_edge(prior, glob, windows)] = np.nan
         is_direct = np.isfinite(scores)
+        spreads[~is_direct] = np.nan  # only a direct measurement's sigma comes from its spread
         todo = np.nonzero(~is_direct)[0]
         k = max(self.k, vote_k)
         dist = np.full((n, k), np.inf, np.float32)
@@ -345,7 +346,7 @@ class Localizer:
             if self.registrar is None:
                 glob[todo] = se2_compose(self.nodes_map[nodes[todo]], self.regress(nodes[todo], emb))
             else:
-                glob[todo], matched[todo], scores[todo], spreads[todo] = self._register_nodes(
+                glob[todo], matched[todo], scores[todo] = self._register_nodes(
                     emb,
                     rasters[todo],
                     nodes[todo],
@@ -382,10 +383,9 @@ class Localizer:
         prior: np.ndarray | None,
         cov: np.ndarray | None,
         prior_sigmas: float,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Registration's first step (node references, from the prior or the regressor) and its
-        second (keyframes): poses (N, 3) in the map frame, the nodes registered against, scores,
-        and the keyframe step's spreads along the road (NaN where it did not run or relocalized)."""
+        second (keyframes): poses (N, 3) in the map frame, the nodes registered against, scores."""
         window = None
         if prior is not None:
             guess = lambda n, q: se2_relative(self.nodes_map[n], prior[q])  # noqa: E731
@@ -421,19 +421,17 @@ class Localizer:
             better = np.asarray(s_b, np.float64) > scores[b]
             nodes[b[better]], rel[b[better]], scores[b[better]] = n_b[better], rel_b[better], np.asarray(s_b)[better]
         glob = se2_compose(self.nodes_map[nodes], rel)
-        spreads = np.full(len(nodes), np.nan)
         if self.refiner is None:
-            return glob, nodes, scores, spreads
+            return glob, nodes, scores
         if prior is None:  # nothing to trust but the node step's node: relocalize over its keyframes
             kf_glob, kf_scores = relocalize_after_node_step(
                 self.refiner, self.topo, self._keyframes_of_node, rasters, glob
             )
-            kf_spreads = np.full(len(nodes), np.nan)
         else:
-            kf_glob, kf_scores, kf_spreads = self.refiner.register(rasters, glob)
+            kf_glob, kf_scores, _ = self.refiner.register(rasters, glob)
         found = np.isfinite(kf_scores)
-        glob[found], scores[found], spreads[found] = kf_glob[found], kf_scores[found], kf_spreads[found]
-        return glob, nodes, scores, spreads
+        glob[found], scores[found] = kf_glob[found], kf_scores[found]
+        return glob, nodes, scores
 
     def fine_given_node(
         self, nodes: np.ndarray, embeddings: np.ndarray, rasters: np.ndarray | None = None

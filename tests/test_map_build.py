@@ -106,6 +106,7 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
     assert np.array_equal([x.pose_map for x in lazy], [x.pose_map for x in direct])
     assert all(np.isnan(x.distance) and not x.candidates for x in lazy if x.direct)  # not retrieved
     assert all(np.isfinite(x.distance) and x.candidates for x in lazy if not x.direct)
+    assert all(np.isfinite(x.spread_long_m) == x.direct for x in lazy)  # the spread sets a direct one's sigma
     want, scores, _ = loc.refiner.register(sbev[test], prior, prior_window(prior[:, 2], cov, 3.0))
     assert np.allclose(np.array([x.pose_map for x in direct])[used], want[used])
     err = np.linalg.norm(np.array([x.pose_map for x in direct])[:, :2] - d.poses_map[test, :2], axis=1)
