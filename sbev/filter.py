@@ -49,6 +49,15 @@ class FilterConfig:
     consensus_m: float = 1.0
     consensus_deg: float = 2.0
     consensus_gap_s: float = 2.0  # a held measurement older than this is dropped, not compared
+    # After this many S-BEV measurements in a row gated out (0: never), the state is doubted: its
+    # heading and position sigmas are raised to at least these and the next fused S-BEV must again
+    # be agreed by the one after it (the consensus above). A wrong heading taken early is otherwise
+    # kept: odometry turns it into lateral drift, GNSS (weighted low) corrects that only slowly, and
+    # every right measurement is gated out against it (highway, other lane, fog: the first frames
+    # fixed the heading 7 deg off and the filter drifted up to 7 m aside for the next 9 s).
+    reanchor_after: int = 20
+    reanchor_sigma_m: float = 1.0
+    reanchor_sigma_deg: float = 5.0
 
 
 def _finite(name: str, *values) -> None:
@@ -90,6 +99,7 @@ class LocalizationFilter:
         self.rejected_in_row = 0  # S-BEV measurements gated out since the last accepted one
         self.gnss_rejected_in_row = 0
         self.resets = 0
+        self.reanchors = 0  # times the state was doubted after a run of rejections
         self.anchored = False  # an S-BEV measurement fused since the (re)start
         self.held: np.ndarray | None = None  # the S-BEV measurement waiting for one to agree, dead-reckoned
         self.held_t_s: float | None = None  # when it was measured
@@ -179,7 +189,19 @@ class LocalizationFilter:
         self.rejected_in_row = 0 if accepted else self.rejected_in_row + 1
         if accepted:
             self.anchored, self.held, self.held_t_s = True, None, None
+        elif self.config.reanchor_after and self.rejected_in_row % self.config.reanchor_after == 0:
+            self._doubt()
         return accepted
+
+    def _doubt(self) -> None:
+        """Raise the heading and position sigmas to the re-anchoring floor (correlations kept)
+        and wait for two S-BEV measurements that agree before fusing one."""
+        c = self.config
+        floor = np.array([c.reanchor_sigma_m, c.reanchor_sigma_m, np.deg2rad(c.reanchor_sigma_deg)])
+        scale = np.maximum(floor / np.sqrt(np.maximum(np.diag(self._ekf.P), 1e-18)), 1.0)
+        self._ekf.P = self._ekf.P * np.outer(scale, scale)
+        self.anchored, self.held, self.held_t_s = False, None, None
+        self.reanchors += 1
 
     def _agrees_with_held(self, t_s: float, pose_map: np.ndarray) -> bool:
         """The held measurement, dead-reckoned to now, is within the consensus of ``pose_map``."""
@@ -220,6 +242,7 @@ class LocalizationFilter:
                 "rejected_in_row": self.rejected_in_row,
                 "gnss_rejected_in_row": self.gnss_rejected_in_row,
                 "resets": self.resets,
+                "reanchors": self.reanchors,
                 "anchored": self.anchored,
                 "held": None if self.held is None else self.held.tolist(),
                 "held_t_s": self.held_t_s,
@@ -254,6 +277,7 @@ class LocalizationFilter:
         f.rejected_in_row = int(head.get("rejected_in_row", 0))
         f.gnss_rejected_in_row = int(head.get("gnss_rejected_in_row", 0))
         f.resets = int(head.get("resets", 0))
+        f.reanchors = int(head.get("reanchors", 0))
         f.anchored = bool(head.get("anchored", f.initialised))  # states saved before consensus: as they ran
         f.held = None if head.get("held") is None else np.array(head["held"], np.float64)
         f.held_t_s = head.get("held_t_s")

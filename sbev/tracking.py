@@ -56,16 +56,18 @@ class TrackConfig(BaseModel):
     )
     direct_max_sigma_deg: float = Field(1.0, ge=0.0)
     min_sigma_direct: tuple[float, float, float] = Field(
-        (1.0, 0.3, 1.0),
+        (1.0, 0.3, 2.0),
         description="as min_sigma, for measurements registered straight from a confident prior: their "
         "errors are local (no node step to slide metres along the road), so they may count for more",
     )
     min_sigma: tuple[float, float, float] = Field(
-        (2.4, 0.3, 1.0),
+        (2.4, 0.3, 2.0),
         description="floor of the S-BEV measurement's sigmas (longitudinal m, lateral m, heading deg): the map's "
         "covariance is fitted on its own held-out frames, easier than other weathers and lanes, and a "
         "registration seeded by the filter is not independent of it. With a 1 m floor one wrong first "
-        "measurement (10 m along the road, at night) collapsed the filter onto itself",
+        "measurement (10 m along the road, at night) collapsed the filter onto itself. Heading 2 deg, not "
+        "the map's 0.4: from the highway's other lane the heading errs 3 deg (node step) and 0.6 (direct); "
+        "with 1 deg a run of them turned the filter 5 deg and odometry carried it 6 m aside",
     )
     spread_sigma_scale: float = Field(
         3.0,

@@ -206,3 +206,32 @@ def test_a_first_measurement_is_fused_only_once_the_next_agrees_with_it():
     assert not late.update_pose(t[5] + 5.0, truth[5], COV)  # held 5 s ago: dropped, not compared
     off = LocalizationFilter(FilterConfig(consensus_m=0.0))
     assert off.update_pose(t[0], aliased, COV)  # consensus off: the first measurement is fused
+
+
+def test_a_state_every_measurement_contradicts_is_doubted_and_re_anchored():
+    truth, t = drive(60, w=0.0)
+    wrong = np.deg2rad(6.0)  # a heading taken from two agreeing but wrong first S-BEVs
+
+    def run(config):
+        f = LocalizationFilter(config)
+        f.initialise(truth[0] + [0.0, 0.0, wrong], 0.2, 0.005)
+        for k in (0, 1):  # the two wrong ones, consensus reached on the second
+            if k:
+                f.predict(t[k], 10.0, 0.0)
+            f.update_pose(t[k], truth[k] + [10.0 * t[k] * (np.cos(wrong) - 1), 10.0 * t[k] * np.sin(wrong), wrong], COV)
+        assert f.anchored
+        fused = []
+        for k in range(2, len(t)):
+            f.predict(t[k], 10.0, 0.0)
+            fused.append(f.update_pose(t[k], truth[k], COV))
+        return f, fused
+
+    stuck, fused = run(FilterConfig(reanchor_after=0))
+    assert not any(fused) and stuck.reanchors == 0  # every right measurement gated out ...
+    assert abs(stuck.x[2] - truth[-1, 2]) > np.deg2rad(5) and abs(stuck.x[1] - truth[-1, 1]) > 4.0  # ... drifting aside
+    f, fused = run(FilterConfig())
+    n = f.config.reanchor_after
+    assert f.reanchors == 1 and not any(fused[:n]) and not fused[n]  # doubted, then the next one is held ...
+    assert all(fused[n + 1 :])  # ... fused once the one after agrees, and from then on
+    assert abs(f.x[2] - truth[-1, 2]) < np.deg2rad(1.0) and np.hypot(*(f.x[:2] - truth[-1, :2])) < 0.5
+    assert LocalizationFilter.from_bytes(f.to_bytes()).reanchors == 1
