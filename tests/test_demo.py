@@ -26,9 +26,15 @@ def test_demo_drives_two_clients_and_prints_the_table(tiny_bundle, tmp_path):
         assert c["frames"] == 12 and c["latency_ms_p50"] > 0 and c["filtered_mae_m"] is not None
 
 
+def _sigint_default() -> None:
+    # a runner started in the background (`cmd &`, nohup) hands its children SIGINT ignored, and
+    # Python keeps it so: then no Ctrl-C reaches the demo. A terminal's Ctrl-C is what is tested
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_stops_everything_cleanly(tiny_bundle, tmp_path):
     proc = subprocess.Popen(demo_cmd(tiny_bundle, tmp_path, "--keep-serving"), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)  # fmt: skip
+                            stderr=subprocess.STDOUT, text=True, preexec_fn=_sigint_default)  # fmt: skip
     lines = []
     deadline = time.monotonic() + 600
     for line in proc.stdout:
