@@ -17,7 +17,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from sbev.errors import SbevError
-from sbev.geometry import covariance_map_from_vehicle, se2_relative, wrap_angle
+from sbev.geometry import covariance_map_from_vehicle, covariance_with_sigmas, se2_relative, wrap_angle
 
 CHI2_99 = {2: 9.210, 3: 11.345}  # chi-square 99 % quantiles by degrees of freedom
 _MAGIC = b"SBEVKF1\0"
@@ -198,8 +198,8 @@ class LocalizationFilter:
         and wait for two S-BEV measurements that agree before fusing one."""
         c = self.config
         floor = np.array([c.reanchor_sigma_m, c.reanchor_sigma_m, np.deg2rad(c.reanchor_sigma_deg)])
-        scale = np.maximum(floor / np.sqrt(np.maximum(np.diag(self._ekf.P), 1e-18)), 1.0)
-        self._ekf.P = self._ekf.P * np.outer(scale, scale)
+        P = self._ekf.P
+        self._ekf.P = covariance_with_sigmas(P, np.maximum(np.sqrt(np.maximum(np.diag(P), 0.0)), floor))
         self.anchored, self.held, self.held_t_s = False, None, None
         self.reanchors += 1
 

@@ -128,6 +128,13 @@ def covariance_map_from_vehicle(theta_rad: float, cov_vehicle: Array) -> Array:
     return rot @ np.asarray(cov_vehicle, dtype=np.float64) @ rot.T
 
 
+def covariance_with_sigmas(cov: Array, sigmas: Array) -> Array:
+    """``cov`` (n, n) with its standard deviations set to ``sigmas`` (n,), correlations kept."""
+    now = np.sqrt(np.maximum(np.diag(cov), 1e-18))
+    scale = np.asarray(sigmas, np.float64) / now
+    return cov * np.outer(scale, scale)
+
+
 def odometry_step(pose: np.ndarray, dt_s: float, speed_mps: float, yaw_rate_radps: float) -> np.ndarray:
     """One dead-reckoning step of the unicycle model (midpoint heading); pose is [x, y, theta]."""
     th = pose[2] + 0.5 * yaw_rate_radps * dt_s

@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from sbev.filter import LocalizationFilter
+from sbev.geometry import covariance_with_sigmas
 from sbev.localizer import Localizer, Measurement, nodes_in_prior
 
 
@@ -115,11 +116,10 @@ def measurement_covariance(
     (m, m, deg); with ``long_sigma_m``, the longitudinal sigma is that instead (never below its
     floor); correlations kept."""
     floor = np.array([min_sigma[0], min_sigma[1], np.deg2rad(min_sigma[2])])
-    sigma = np.sqrt(np.maximum(np.diag(cov_vehicle), 1e-18))
-    scale = np.maximum(floor / sigma, 1.0)
+    sigmas = np.maximum(np.sqrt(np.maximum(np.diag(cov_vehicle), 0.0)), floor)
     if long_sigma_m is not None:
-        scale[0] = max(long_sigma_m, floor[0]) / sigma[0]
-    return cov_vehicle * np.outer(scale, scale)
+        sigmas[0] = max(long_sigma_m, floor[0])
+    return covariance_with_sigmas(cov_vehicle, sigmas)
 
 
 def position_sigma_m(filt: LocalizationFilter) -> float:

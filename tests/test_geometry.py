@@ -5,6 +5,7 @@ from hypothesis import strategies as st
 
 from sbev.errors import GeometryError
 from sbev.geometry import (
+    covariance_with_sigmas,
     ground_pose_from_camworld,
     matrix_to_se2,
     path_length_m,
@@ -102,3 +103,11 @@ def test_ground_pose_from_camera_world():
 
 def test_path_length():
     assert path_length_m(np.array([[0, 0, 0], [3, 4, 0], [3, 5, 1.0]])) == pytest.approx(6.0)
+
+
+def test_a_covariance_given_new_sigmas_keeps_its_correlations():
+    cov = np.array([[4.0, 1.2, 0.1], [1.2, 1.0, 0.0], [0.1, 0.0, 0.01]])
+    out = covariance_with_sigmas(cov, [1.0, 3.0, 0.1])
+    assert np.allclose(np.sqrt(np.diag(out)), [1.0, 3.0, 0.1])
+    corr = lambda c: c / np.sqrt(np.outer(np.diag(c), np.diag(c)))  # noqa: E731
+    assert np.allclose(corr(out), corr(cov))
