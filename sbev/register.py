@@ -7,8 +7,9 @@ every translation is scored at once by an FFT cross-correlation summed over clas
 
     score(t) = (1 + w) * [cells whose classes agree] - w * [cells occupied in both]
 
-so a shift that lays road on building loses what one that lays road on road wins. numpy,
-OpenCV and scipy.fft, no training; thread-safe (references are cached under a lock).
+so a shift that lays road on building loses what one that lays road on road wins. The position
+along x is then searched again, near that optimum, with dashes and posts alone (``along_classes``).
+numpy, OpenCV and scipy.fft, no training; thread-safe (references are cached under a lock).
 """
 
 from __future__ import annotations
@@ -62,6 +63,18 @@ class RegisterConfig(BaseModel):
     fine: bool = Field(True, description="refine at full resolution around the coarse optimum")
     fine_step_deg: float = Field(0.5, gt=0.0)
     mismatch_weight: float = Field(1.0, ge=0.0)
+    # Road, kerbs and walls run along the road: along it they say only where they start and stop
+    # being seen, which fog moves (its S-BEVs see road 15 m ahead, the map 38: registered from the
+    # truth they read +3.5 m, highway other lane). Dashes and posts say where along the road one is.
+    along_classes: tuple[str, ...] = Field(
+        ("lane_marking", "pole", "tree", "traffic_sign", "traffic_light"),
+        description="once heading and offset are found, the position along x is searched again with "
+        "these classes alone (where the query shows enough of them); (): all classes decide it",
+    )
+    # dashes repeat (urban: every 6 m): searched wider, the along pass takes a wrong one
+    along_window_m: float = Field(
+        1.5, gt=0.0, description="half-window of that search, around the position all classes found"
+    )
 
 
 class KeyframeConfig(BaseModel):
@@ -189,6 +202,7 @@ class Registrar:
     # for the spread along x: a shift whose agreement is this share of the peak's below it counts
     # e times less likely. Not in RegisterConfig: it changes no map, and a map's cache key is its config
     SPREAD_TEMPERATURE = 0.01
+    ALONG_MIN_CELLS = 50  # fewer cells of along_classes than this: the search over all classes stands
 
     def __init__(
         self,
@@ -204,6 +218,11 @@ class Registrar:
             raise BevError(f"S-BEV size {spec.size_px} is not divisible by coarse_factor {conf.coarse_factor}")
         self.spec, self.conf = spec, conf
         self._lut = class_groups(class_names)
+        unknown = sorted(set(conf.along_classes) - set(class_names))
+        if unknown:
+            raise BevError(f"along_classes {', '.join(unknown)} are not classes of this map")
+        along = np.isin(np.asarray(class_names), conf.along_classes)
+        self._along_lut = np.where(along, self._lut, 0).astype(np.uint8) if conf.along_classes else None
         self._table = np.eye(int(self._lut.max()) + 1, dtype=np.float32)[:, 1:]
         self._references = references
         # spectra per reference; bounded where references are many (keyframes), least recent out
@@ -260,6 +279,8 @@ class Registrar:
         score, r, col, theta, spread_x_m = coarse[i]
         if self.conf.fine:
             score, r, col, theta = self._fine(q_groups, int(nodes[i]), r, col, theta)
+        if self._along_lut is not None:  # (the spread along x stays that of all classes: the wider)
+            r = self._along(query, int(nodes[i]), np.asarray(guesses_rel[i], np.float64), windows[i], r, col, theta)
         m = self.spec.m_per_px
         # translation t (m) shows as a shift of (drow, dcol) = -(t_x, t_y) / m_per_px
         return i, Registration(np.array([-r * m, -col * m, theta]), float(score), spread_x_m)
@@ -316,6 +337,45 @@ class Registrar:
         if i == 1:
             theta += _vertex(*scores) * np.deg2rad(step)
         return score, r, col, theta
+
+    def _along(
+        self,
+        query: np.ndarray,
+        node: int,
+        guess: np.ndarray,
+        half: tuple[float, ...] | None,
+        r: float,
+        col: float,
+        theta: float,
+    ) -> float:
+        """The row shift (full cells) of the query turned by ``theta`` and shifted ``col`` cells
+        across, searched along x with ``along_classes`` alone (full resolution) within
+        ``along_window_m`` of ``r`` and the step's window around ``guess``; ``r`` where the query
+        shows too few of them."""
+        turned = _move(self._along_lut[query], self.spec, theta)
+        rows_q, cols_q = np.nonzero(turned)
+        if len(rows_q) < self.ALONG_MIN_CELLS:
+            return r
+        groups_q = turned[rows_q, cols_q]
+        ref = self._along_lut[self._references[node]]
+        m, n, w = self.spec.m_per_px, self.spec.size_px, self.conf.mismatch_weight
+        hx = self.conf.search_x_m if half is None else min(half[0], self.conf.search_x_m)
+        centre = -guess[0] / m  # translation t shows as a shift of -t / m_per_px
+        near = self.conf.along_window_m / m
+        lo, hi = max(centre - hx / m, r - near), min(centre + hx / m, r + near)
+        shifts = np.arange(int(np.floor(lo)), int(np.ceil(hi)) + 1)
+        if not len(shifts):
+            return r
+        at_r = rows_q[None, :] + shifts[:, None]  # (shifts, cells)
+        at_c = np.broadcast_to(cols_q + int(round(col)), at_r.shape)
+        inside = (at_r >= 0) & (at_r < n) & (at_c >= 0) & (at_c < n)
+        seen = np.where(inside, ref[np.clip(at_r, 0, n - 1), np.clip(at_c, 0, n - 1)], 0)
+        profile = (1.0 + w) * (seen == groups_q).sum(axis=1) - w * (seen > 0).sum(axis=1)
+        k = int(np.argmax(profile))
+        if profile[k] <= 0:  # nothing of them agrees anywhere in the window
+            return r
+        frac = _vertex(*profile[k - 1 : k + 2]) if 0 < k < len(profile) - 1 else 0.0
+        return float(shifts[k] + frac)
 
 
 class KeyframeFit(NamedTuple):

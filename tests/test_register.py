@@ -111,6 +111,56 @@ def test_the_search_stays_inside_its_window():
     assert abs(out.pose_rel[1]) <= conf.search_y_m + 2 * cell
 
 
+def highway(seed: int) -> np.ndarray:
+    """A road between kerbs and fences, the same all along but for its dashed lines and a few posts."""
+    rng = np.random.default_rng(seed)
+    ids = {n: i for i, n in enumerate(NAMES)}
+    a = np.full((SPEC.size_px, SPEC.size_px), ids["terrain"], np.uint8)
+    a[:, 44:84] = ids["road"]
+    a[:, 40:44] = a[:, 84:88] = ids["sidewalk"]
+    a[:, 30:32] = a[:, 96:98] = ids["fence"]
+    for r in range(seed * 7, SPEC.size_px, 40):  # dashes 3 m long, 10 m apart
+        a[r : r + 12, 57:59] = a[r : r + 12, 69:71] = ids["lane_marking"]
+    for r in rng.integers(0, SPEC.size_px - 2, 5):
+        a[r : r + 2, 38:40] = ids["pole"]
+    return a
+
+
+def in_view(raster: np.ndarray, reach_m: float) -> np.ndarray:
+    """What a camera sees of ``raster``: a wedge widening ahead, ``reach_m`` deep."""
+    n, m = SPEC.size_px, SPEC.m_per_px
+    x = (n - 0.5 - np.arange(n))[:, None] * m
+    y = (n / 2 - 0.5 - np.arange(n))[None, :] * m
+    out = raster.copy()
+    out[~((np.abs(y) <= 2.0 + 0.9 * x) & (x <= reach_m))] = 0
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_view_fog_cuts_short_is_placed_along_the_road_by_its_dashes_and_posts(seed):
+    # the map saw the whole wedge; the query sees 12 m of it. Shifted ahead its road still lies on
+    # the map's road, shifted back it leaves the map's narrower near field: over all classes the
+    # registration reads ahead. Dashes and posts are where they are, however far one sees
+    world = highway(seed)
+    ref = in_view(world, 40.0)
+    conf = RegisterConfig(search_x_m=4.0, search_y_m=1.0)
+    along = Registrar(ref[None], SPEC, NAMES, conf)
+    every_class = Registrar(ref[None], SPEC, NAMES, conf.model_copy(update={"along_classes": ()}))
+    errors_along, errors_all = [], []
+    for dx in (-1.5, -0.5, 0.7, 1.6):
+        rel = np.array([dx, 0.2, 0.0])
+        query = in_view(seen_from(world, rel), 12.0)
+        errors_along.append(along.register(query, 0, np.zeros(3)).pose_rel[0] - dx)
+        errors_all.append(every_class.register(query, 0, np.zeros(3)).pose_rel[0] - dx)
+    assert max(errors_all) > 1.0  # read ahead
+    assert np.abs(errors_along).max() < 0.3
+
+
+def test_along_classes_must_be_the_maps():
+    with pytest.raises(BevError, match="along_classes.*kerbstone"):
+        Registrar(street(0)[None], SPEC, NAMES, RegisterConfig(along_classes=("lane_marking", "kerbstone")))
+
+
 def test_bad_shapes_are_refused():
     with pytest.raises(BevError, match="references must be"):
         Registrar(np.zeros((2, 10, 10), np.uint8), SPEC, NAMES, RegisterConfig())
