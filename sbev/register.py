@@ -279,7 +279,9 @@ class Registrar:
         score, r, col, theta, spread_x_m = coarse[i]
         if self.conf.fine:
             score, r, col, theta = self._fine(q_groups, int(nodes[i]), r, col, theta)
-        if self._along_lut is not None:  # (the spread along x stays that of all classes: the wider)
+        # the spread along x stays that of all classes: the along profile's made the highway's
+        # other lane over-confident in a replay (the issue note)
+        if self._along_lut is not None:
             r = self._along(query, int(nodes[i]), np.asarray(guesses_rel[i], np.float64), windows[i], r, col, theta)
         m = self.spec.m_per_px
         # translation t (m) shows as a shift of (drow, dcol) = -(t_x, t_y) / m_per_px
