@@ -97,6 +97,7 @@ class LocalizationFilter:
         self.updates = 0
         self.rejected = 0
         self.rejected_in_row = 0  # S-BEV measurements gated out since the last accepted one
+        self.last_rejected_source: str | None = None  # the caller's name for the last one gated out
         self.gnss_rejected_in_row = 0
         self.resets = 0
         self.reanchors = 0  # times the state was doubted after a run of rejections
@@ -172,9 +173,10 @@ class LocalizationFilter:
         self.updates += 1
         return True
 
-    def update_pose(self, t_s: float, pose_map: np.ndarray, cov_vehicle: np.ndarray) -> bool:
+    def update_pose(self, t_s: float, pose_map: np.ndarray, cov_vehicle: np.ndarray, source: str | None = None) -> bool:
         """An S-BEV measurement (x, y, theta) with its covariance in the vehicle frame
-        (longitudinal, lateral, heading). Returns False when gated out."""
+        (longitudinal, lateral, heading). Returns False when gated out; ``source`` (how the
+        caller made it) is kept as ``last_rejected_source`` when it is."""
         pose_map = np.asarray(pose_map, dtype=np.float64)
         cov_vehicle = np.asarray(cov_vehicle, dtype=np.float64)
         _finite("measurement", pose_map, cov_vehicle)
@@ -187,6 +189,8 @@ class LocalizationFilter:
             return False
         accepted = self._gated_update(pose_map, np.eye(3), R)
         self.rejected_in_row = 0 if accepted else self.rejected_in_row + 1
+        if not accepted:
+            self.last_rejected_source = source
         if accepted:
             self.anchored, self.held, self.held_t_s = True, None, None
         elif self.config.reanchor_after and self.rejected_in_row % self.config.reanchor_after == 0:
@@ -240,6 +244,7 @@ class LocalizationFilter:
                 "updates": self.updates,
                 "rejected": self.rejected,
                 "rejected_in_row": self.rejected_in_row,
+                "last_rejected_source": self.last_rejected_source,
                 "gnss_rejected_in_row": self.gnss_rejected_in_row,
                 "resets": self.resets,
                 "reanchors": self.reanchors,
@@ -275,6 +280,7 @@ class LocalizationFilter:
             head["rejected"],
         )
         f.rejected_in_row = int(head.get("rejected_in_row", 0))
+        f.last_rejected_source = head.get("last_rejected_source")
         f.gnss_rejected_in_row = int(head.get("gnss_rejected_in_row", 0))
         f.resets = int(head.get("resets", 0))
         f.reanchors = int(head.get("reanchors", 0))

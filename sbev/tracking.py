@@ -17,6 +17,9 @@ from sbev.filter import LocalizationFilter
 from sbev.geometry import covariance_with_sigmas
 from sbev.localizer import Localizer, Measurement, nodes_in_prior
 
+# how a fused measurement was made, as the filter keeps it for the one it last refused
+SOURCE_DIRECT, SOURCE_NODE, SOURCE_EXTERNAL = "direct", "node_step", "external"
+
 
 class TrackConfig(BaseModel):
     """How a session turns S-BEVs into poses; each switch is measured in its own row by ``sbev eval``."""
@@ -49,11 +52,15 @@ class TrackConfig(BaseModel):
         description="prior-seeded registration searches this many sigmas of the prediction (0: the map's window)",
     )
     direct_max_sigma_m: float = Field(
-        0.75,
+        2.5,
         ge=0.0,
         description="while prior-seeded and the filter's position sigma is below this (and its heading sigma "
         "below direct_max_sigma_deg), register straight against the keyframes near the prediction, "
-        "skipping the node references (0: never)",
+        "skipping the node references (0: never). The search reaches prior_window_sigmas of the prediction "
+        "and falls back to the node step at its edge, so a wider prior costs a wider window, not a wrong "
+        "match; the node step meanwhile errs metres along the road where the vehicle is far from its node "
+        "(a node's reference sees less of what the vehicle sees): with 0.75 the highway's first 40 frames "
+        "in rain read 5 m behind (replays: V2-rain node accuracy 97.3 -> 98.7 %, V3->V2-fog 94.1 -> 96.2 %)",
     )
     direct_max_sigma_deg: float = Field(1.0, ge=0.0)
     min_sigma_direct: tuple[float, float, float] = Field(
@@ -177,9 +184,10 @@ def track_step(
             filt.x[None] if seeded else None,
             filt.P[None] if seeded and conf.prior_window_sigmas > 0 else None,
             conf.prior_window_sigmas,
-            # not right after a rejection: a seeded registration the filter refuses says the filter is off
+            # not right after the filter refused a direct one: that says the filter is off. A refused
+            # node step says nothing of the prior (from the other lane it can read the wrong lane)
             seeded
-            and filt.rejected_in_row == 0
+            and (filt.rejected_in_row == 0 or filt.last_rejected_source != SOURCE_DIRECT)
             and confident(filt, conf.direct_max_sigma_m, conf.direct_max_sigma_deg),
             timings,
         )[0]
@@ -191,7 +199,8 @@ def track_step(
         if meas.direct and conf.spread_sigma_scale > 0 and np.isfinite(meas.spread_long_m):
             long_sigma = conf.spread_sigma_scale * meas.spread_long_m
         cov = measurement_covariance(localizer.covariance_vehicle, floor, long_sigma)
-        accepted = filt.update_pose(t_s, meas.pose_map, cov)
+        source = SOURCE_EXTERNAL if measurement is not None else SOURCE_DIRECT if meas.direct else SOURCE_NODE
+        accepted = filt.update_pose(t_s, meas.pose_map, cov, source)
         timings["filter_update"] = (time.perf_counter() - t) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return StepResult(meas, accepted, searched, filt.x, filt.P, timings)

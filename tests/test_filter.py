@@ -72,6 +72,7 @@ def test_serialisation_round_trips_exactly():
         "updates",
         "rejected",
         "rejected_in_row",
+        "last_rejected_source",
         "gnss_rejected_in_row",
         "resets",
         "initialised",
@@ -160,6 +161,43 @@ def test_a_direct_measurement_counts_as_much_as_its_registration_spread_says():
     sharp, flat, off = pulled(0.1), pulled(1.0), pulled(0.1, spread_sigma_scale=0.0)
     assert sharp > 0.4 and 0.05 < flat < sharp - 0.2  # sigma 1 m (the floor), then 3 m
     assert off < 0.02 and pulled(0.1, direct=False) < 0.02  # the map's 12 m: hardly moved
+
+
+def test_a_refused_node_step_leaves_the_next_frame_direct_a_refused_direct_one_does_not():
+    from types import SimpleNamespace
+
+    from sbev.localizer import Measurement
+    from sbev.tracking import TrackConfig, track_step
+
+    asked = []
+    far = np.array([0.0, 30.0, 0.0])  # 30 m aside: every measurement here is gated out
+
+    def measure(_emb, _k, _allowed, _rasters, _prior, _cov, _sigmas, direct, _timings):
+        asked.append(direct)
+        return [Measurement(0, far, far, 1.0, (), 1.0, direct, 0.5 if direct else float("nan"))]
+
+    localizer = SimpleNamespace(
+        covariance_vehicle=np.diag([1.0, 0.1**2, np.deg2rad(0.5) ** 2]),
+        nodes_map=np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]]),
+        reach_m=10.0,
+        reach_rad=0.5,
+        check_raster=lambda raster: None,
+        measure=measure,
+    )
+    raster = np.zeros((4, 4), np.uint8)
+    f = LocalizationFilter(FilterConfig(consensus_m=0.0, reanchor_after=0))
+    f.initialise(np.zeros(3), 1.5, np.deg2rad(0.5))  # a prior of 1.5 m: wider than the node step's own error
+    conf = TrackConfig()
+    track_step(localizer, f, conf, 0.0, 0.0, 0.0, raster=raster)
+    assert asked == [True] and f.rejected_in_row == 1 and f.last_rejected_source == "direct"
+    track_step(localizer, f, conf, 0.1, 0.0, 0.0, raster=raster)  # the filter refused a direct one:
+    assert not asked[-1] and f.last_rejected_source == "node_step"  # the node step decides
+    track_step(localizer, f, conf, 0.2, 0.0, 0.0, raster=raster)  # a refused node step: direct again
+    assert asked[-1] and f.rejected_in_row == 3
+    g = LocalizationFilter.from_bytes(f.to_bytes())
+    assert g.last_rejected_source == "direct"  # a session's next frame, on another worker, knows it too
+    track_step(localizer, f, TrackConfig(direct_max_sigma_m=1.0), 0.3, 0.0, 0.0, raster=raster)
+    assert not asked[-1]  # a prior wider than the limit: the node step
 
 
 def test_a_lost_filter_retries_the_whole_map_periodically_and_its_gate_in_between():
