@@ -59,8 +59,9 @@ class TrackConfig(BaseModel):
         "skipping the node references (0: never). The search reaches prior_window_sigmas of the prediction "
         "and falls back to the node step at its edge, so a wider prior costs a wider window, not a wrong "
         "match; the node step meanwhile errs metres along the road where the vehicle is far from its node "
-        "(a node's reference sees less of what the vehicle sees): with 0.75 the highway's first 40 frames "
-        "in rain read 5 m behind (replays: V2-rain node accuracy 97.3 -> 98.7 %, V3->V2-fog 94.1 -> 96.2 %)",
+        "(a node's reference sees less of what the vehicle sees): with 0.75 the highway rain drive's first "
+        "40 frames went through it, 4-7 m behind from 15 m past each node (replays: V2-rain node accuracy "
+        "97.3 -> 98.7 %, V3->V2-fog 94.1 -> 96.2 %)",
     )
     direct_max_sigma_deg: float = Field(1.0, ge=0.0)
     min_sigma_direct: tuple[float, float, float] = Field(
