@@ -189,12 +189,12 @@ class LocalizationFilter:
             return False
         accepted = self._gated_update(pose_map, np.eye(3), R)
         self.rejected_in_row = 0 if accepted else self.rejected_in_row + 1
-        if not accepted:
-            self.last_rejected_source = source
         if accepted:
             self.anchored, self.held, self.held_t_s = True, None, None
-        elif self.config.reanchor_after and self.rejected_in_row % self.config.reanchor_after == 0:
-            self._doubt()
+        else:
+            self.last_rejected_source = source
+            if self.config.reanchor_after and self.rejected_in_row % self.config.reanchor_after == 0:
+                self._doubt()
         return accepted
 
     def _doubt(self) -> None:
