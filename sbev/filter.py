@@ -97,6 +97,8 @@ class LocalizationFilter:
         self.updates = 0
         self.rejected = 0
         self.rejected_in_row = 0  # S-BEV measurements gated out since the last accepted one
+        # ... and those gated out or held for a consensus: how long the filter has gone without one
+        self.unfused_in_row = 0
         self.last_rejected_source: str | None = None  # the caller's name for the last one gated out
         self.gnss_rejected_in_row = 0
         self.resets = 0
@@ -186,9 +188,11 @@ class LocalizationFilter:
             self._init(pose_map, self.config.init_sigma_xy_m, self.config.init_sigma_theta_rad)
         if not self.anchored and self.config.consensus_m > 0 and not self._agrees_with_held(t_s, pose_map):
             self.held, self.held_t_s = pose_map.copy(), float(t_s)  # not fused, not rejected: it waits
+            self.unfused_in_row += 1
             return False
         accepted = self._gated_update(pose_map, np.eye(3), R)
         self.rejected_in_row = 0 if accepted else self.rejected_in_row + 1
+        self.unfused_in_row = 0 if accepted else self.unfused_in_row + 1
         if accepted:
             self.anchored, self.held, self.held_t_s = True, None, None
         else:
@@ -231,7 +235,7 @@ class LocalizationFilter:
             theta = self._ekf.x[2, 0]
             self._init(np.array([xy_m[0], xy_m[1], theta]), max(sigma_m, self.config.init_sigma_xy_m), 0.5)
             self.gnss_rejected_in_row = 0
-            self.rejected_in_row = 0
+            self.rejected_in_row = self.unfused_in_row = 0
             self.resets += 1
         return accepted
 
@@ -244,6 +248,7 @@ class LocalizationFilter:
                 "updates": self.updates,
                 "rejected": self.rejected,
                 "rejected_in_row": self.rejected_in_row,
+                "unfused_in_row": self.unfused_in_row,
                 "last_rejected_source": self.last_rejected_source,
                 "gnss_rejected_in_row": self.gnss_rejected_in_row,
                 "resets": self.resets,
@@ -280,6 +285,7 @@ class LocalizationFilter:
             head["rejected"],
         )
         f.rejected_in_row = int(head.get("rejected_in_row", 0))
+        f.unfused_in_row = int(head.get("unfused_in_row", f.rejected_in_row))
         f.last_rejected_source = head.get("last_rejected_source")
         f.gnss_rejected_in_row = int(head.get("gnss_rejected_in_row", 0))
         f.resets = int(head.get("resets", 0))

@@ -394,13 +394,18 @@ class Localizer:
         else:
             guess = lambda n, q: self.regress(n, embeddings[q])  # noqa: E731
         retrieved = nodes
+        blind = np.zeros(len(nodes), bool)
+        if prior is not None and cov is not None:
+            blind = cov[:, 2, 2] >= HEADING_UNKNOWN_RAD**2
+        if prior is not None:
+            # the node whose reference covers the prior competes with the retrieved ones: registered
+            # from the prior against a retrieved node 40 m off, the query overlaps nothing (score 0)
+            # and the window's edge was taken for a pose (highway, fog, the first frames)
+            rows_node = np.concatenate([self.node_under(prior, blind)[:, None], rows_node], axis=1)
         nodes, rel, scores = register_candidates(
             self.registrar, rasters, retrieved, rows_node, guess, self.register_candidates, window
         )
         scores = np.asarray(scores, np.float64)
-        blind = np.zeros(len(nodes), bool)
-        if prior is not None and cov is not None:
-            blind = cov[:, 2, 2] >= HEADING_UNKNOWN_RAD**2
         if blind.any():
             # a filter started from a GNSS fix knows no heading (sigma pi), its 0 is no guess: the
             # regressor's heading at the prior's position competes with it, the better agreement
@@ -432,6 +437,14 @@ class Localizer:
         found = np.isfinite(kf_scores)
         glob[found], scores[found] = kf_glob[found], kf_scores[found]
         return glob, nodes, scores
+
+    def node_under(self, poses_map: np.ndarray, heading_unknown: np.ndarray) -> np.ndarray:
+        """(N,) the node each pose (N, 3) is assigned to; by position alone where its heading is unknown."""
+        nodes = self.topo.assign(poses_map).node
+        if heading_unknown.any():
+            d = np.linalg.norm(poses_map[heading_unknown, None, :2] - self.nodes_map[None, :, :2], axis=2)
+            nodes[heading_unknown] = d.argmin(axis=1)
+        return nodes
 
     def fine_given_node(
         self, nodes: np.ndarray, embeddings: np.ndarray, rasters: np.ndarray | None = None

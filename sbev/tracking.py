@@ -111,9 +111,11 @@ def allowed_nodes(localizer: Localizer, filt: LocalizationFilter, conf: TrackCon
 
 
 def lost(filt: LocalizationFilter, conf: TrackConfig) -> bool:
-    """This frame searches the whole map: ``gate_release_after`` measurements in a row rejected,
-    and (with ``lost_global_every`` > 1) it is one of the frames that retry globally."""
-    extra = filt.rejected_in_row - conf.gate_release_after
+    """This frame searches the whole map: ``gate_release_after`` measurements in a row not fused
+    (gated out, or held for a consensus that none gave), and (with ``lost_global_every`` > 1) it is
+    one of the frames that retry globally. (Counted by rejections alone, a filter waiting for a
+    consensus after a re-anchoring searched the whole map on every frame, and no two agreed.)"""
+    extra = filt.unfused_in_row - conf.gate_release_after
     return extra >= 0 and extra % conf.lost_global_every == 0
 
 

@@ -72,6 +72,7 @@ def test_serialisation_round_trips_exactly():
         "updates",
         "rejected",
         "rejected_in_row",
+        "unfused_in_row",
         "last_rejected_source",
         "gnss_rejected_in_row",
         "resets",
@@ -210,10 +211,35 @@ def test_a_lost_filter_retries_the_whole_map_periodically_and_its_gate_in_betwee
     for conf, name in ((every, "every"), (always, "always")):
         searched[name] = []
         for k in range(25):
-            f.rejected_in_row = k
+            f.unfused_in_row = k
             searched[name].append(lost(f, conf))
     assert [k for k, g in enumerate(searched["every"]) if g] == [10, 15, 20]
     assert [k for k, g in enumerate(searched["always"]) if g] == list(range(10, 25))
+
+
+def test_a_filter_waiting_for_a_consensus_after_a_reanchoring_retries_the_whole_map_periodically_only():
+    # highway, other lane: 20 measurements gated out doubted the filter, which then held each one
+    # for the next to agree. Counted by rejections alone (none while holding), every held frame
+    # searched the whole map, and no two whole-map matches agreed for 33 frames.
+    from sbev.tracking import TrackConfig, lost
+
+    truth, t = drive(80)
+    f = LocalizationFilter(FilterConfig(reanchor_after=20))
+    conf = TrackConfig(gate_release_after=10, lost_global_every=5)
+    f.update_gnss(t[0], truth[0, :2], 1.0)
+    schedule = []
+    for k in range(1, len(t)):
+        f.predict(t[k], 10.0, 0.02)
+        schedule.append(lost(f, conf))  # what track_step asks before it measures
+        if k <= 2:
+            f.update_pose(t[k], truth[k], COV)  # two that agree: anchored
+            continue
+        off = [50.0, 0.0, 0.0] if f.anchored else [5.0 * (-1) ** k, 0.0, 0.0]  # gated out; then never agreeing
+        f.update_pose(t[k], truth[k] + off, COV)
+    assert f.reanchors == 1 and not f.anchored and f.rejected == 20 and f.unfused_in_row == len(t) - 3
+    whole_map = [i + 1 for i, g in enumerate(schedule) if g]  # frame numbers
+    assert whole_map == list(range(13, len(t), 5))  # 10 unfused after frame 2, then every 5th
+    assert LocalizationFilter.from_bytes(f.to_bytes()).unfused_in_row == f.unfused_in_row
 
 
 def test_a_first_measurement_is_fused_only_once_the_next_agrees_with_it():

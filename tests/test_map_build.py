@@ -350,10 +350,9 @@ def test_external_onnx_segmenter_goes_into_the_bundle(drive, tmp_path):
     assert (load_bundle(out).node_average() == 1).mean() > 0.05  # everything it saw was 'road'
 
 
-def test_a_prior_that_knows_no_heading_seeds_the_position_only(drive, bundle_path):
-    # a filter started from a GNSS fix: position known to metres, heading 0 with a sigma of pi.
-    # Seeded with that heading, registration searched a few degrees around 0, and a car past a
-    # corner was matched to the street before it.
+def held_out_sbevs(drive, bundle_path, pick):
+    """The bundle, the drive, its split and the S-BEVs (through the camera pipeline) of the
+    held-out frames ``pick(split, drive, held_out_ids)`` chooses, and those ids."""
     bundle = load_bundle(bundle_path)
     m = bundle.manifest
     frames = split_frames([drive], resolve("tiny"))
@@ -361,11 +360,19 @@ def test_a_prior_that_knows_no_heading_seeds_the_position_only(drive, bundle_pat
     seg = OnnxSegmenter(
         OnnxSegmenterConfig.model_validate({**m.segmenter_config, "model_path": bundle.path(m.segmenter.file)})
     )
-    test = np.nonzero(~frames.train)[0]
-    test = test[np.abs(d.poses_map[test, 2]) > np.deg2rad(30.0)][:8]  # past the corner: heading far from 0
-    assert len(test) >= 5
+    test = pick(frames, d, np.nonzero(~frames.train)[0])
     span = range(max(0, int(test[0]) - 5), int(test[-1]) + 1)  # a few frames before, to accumulate
     sbev = np.stack([r for i, r in drive_sbevs(d, m.bev_spec, seg, "stereo", frames=span) if i in set(test.tolist())])
+    return bundle, d, frames, test, sbev
+
+
+def test_a_prior_that_knows_no_heading_seeds_the_position_only(drive, bundle_path):
+    # a filter started from a GNSS fix: position known to metres, heading 0 with a sigma of pi.
+    # Seeded with that heading, registration searched a few degrees around 0, and a car past a
+    # corner was matched to the street before it.
+    past_corner = lambda _f, d, ids: ids[np.abs(d.poses_map[ids, 2]) > np.deg2rad(30.0)][:8]  # noqa: E731
+    bundle, d, _, test, sbev = held_out_sbevs(drive, bundle_path, past_corner)
+    assert len(test) >= 5
     loc = Localizer(bundle)
     prior = np.column_stack([d.poses_map[test, :2] + [1.5, -1.0], np.zeros(len(test))])
     cov = np.tile(np.diag([10.0**2, 10.0**2, np.pi**2]), (len(test), 1, 1))
@@ -377,3 +384,20 @@ def test_a_prior_that_knows_no_heading_seeds_the_position_only(drive, bundle_pat
     tight[:, 2, 2] = np.deg2rad(0.5) ** 2
     held = loc.measure(loc.encode(sbev), 1, None, sbev, prior, tight, 3.0)
     assert np.median(np.rad2deg(np.abs([x.pose_map[2] for x in held]))) < 5.0
+
+
+def test_a_prior_registers_against_the_node_under_it_when_retrieval_picks_one_far_off(drive, bundle_path):
+    # highway, fog, the first frames: retrieval voted a node 40 m ahead of a GNSS prior; registered
+    # from the prior against that node's reference, the query overlapped nothing (score 0), the
+    # window's edge was taken for a pose, and two such frames agreed and anchored the filter.
+    one_node = lambda f, _d, ids: ids[f.node[ids] == np.bincount(f.node[ids]).argmax()][:6]  # noqa: E731
+    bundle, d, frames, near, sbev = held_out_sbevs(drive, bundle_path, one_node)
+    node = int(frames.node[near[0]])
+    far = int(np.argmax(np.linalg.norm(bundle.nodes_map[:, :2] - bundle.nodes_map[node, :2], axis=1)))
+    loc = Localizer(bundle)
+    prior = d.poses_map[near] + np.array([1.0, -0.5, np.deg2rad(1.0)])
+    cov = np.tile(np.diag([2.0**2, 2.0**2, np.deg2rad(2.0) ** 2]), (len(near), 1, 1))
+    meas = loc.measure(loc.encode(sbev), 1, np.array([far]), sbev, prior, cov, 3.0)  # retrieval can give only `far`
+    err_m = np.linalg.norm(np.array([x.pose_map[:2] for x in meas]) - d.poses_map[near, :2], axis=1)
+    assert np.median(err_m) < 1.0 and all(x.score > 0 for x in meas)
+    assert all(x.node != far for x in meas)
