@@ -32,7 +32,10 @@ class TrackConfig(BaseModel):
         15.0, gt=0.0, description="gate retrieval only while the filter's position sigma is below this"
     )
     gate_release_after: int = Field(
-        10, ge=1, description="after this many measurements in a row rejected, search the whole map again"
+        10,
+        ge=1,
+        description="after this many measurements in a row not fused (rejected, or held for a consensus), "
+        "search the whole map again",
     )
     lost_global_every: int = Field(
         5,
