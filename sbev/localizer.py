@@ -189,8 +189,27 @@ def fine_by_keyframes(
     return rel
 
 
+# The least share of an S-BEV's cells a measurement needs filled. The suites' S-BEVs fill 4 % or
+# more in every weather (fog's and night's sparsest frames); a blank one (a covered or black camera)
+# was matched all the same, registered against nothing (score 0), and a session sent nothing but
+# blank ones had its filter started from them.
+MIN_FILLED_SHARE = 0.01
+
+
+def filled_share(raster: np.ndarray) -> float:
+    """Share of an S-BEV's cells that hold a class (0 is empty)."""
+    return float(np.count_nonzero(raster)) / max(1, raster.size)
+
+
 class Localizer:
-    def __init__(self, bundle: Bundle, intra_op_threads: int = 1, k: int = 5, fine_pose: str | None = None):
+    def __init__(
+        self,
+        bundle: Bundle,
+        intra_op_threads: int = 1,
+        k: int = 5,
+        fine_pose: str | None = None,
+        min_filled_share: float = MIN_FILLED_SHARE,
+    ):
         import faiss
         import onnxruntime as ort
 
@@ -203,6 +222,7 @@ class Localizer:
         self.k = max(1, min(k, m.faiss_rows))
         self.scale_m = float(m.training.get("pose_scale_m", 1.0))
         self.fine_pose = fine_pose or m.fine_pose.method
+        self.min_filled_share = float(min_filled_share)
         if self.fine_pose not in FINE_POSES:
             raise BevError(f"fine pose {self.fine_pose!r}: known are {', '.join(FINE_POSES)}")
         # (long, lat, theta) noise of a measurement whose node is right; wrong nodes are the gate's job
@@ -257,6 +277,17 @@ class Localizer:
         n = self.spec.size_px
         if raster.ndim != 2 or raster.shape != (n, n) or raster.dtype != np.uint8:
             raise BevError(f"S-BEV must be a {n}x{n} uint8 raster, got {raster.shape} {raster.dtype}")
+
+    def has_content(self, raster: np.ndarray) -> bool:
+        """Enough of the S-BEV is filled to say where it was seen (see ``MIN_FILLED_SHARE``)."""
+        return filled_share(raster) >= self.min_filled_share
+
+    def check_content(self, raster: np.ndarray) -> None:
+        if not self.has_content(raster):
+            raise BevError(
+                f"S-BEV has {np.count_nonzero(raster)} of {raster.size} cells filled ({filled_share(raster):.1%}); "
+                f"at least {self.min_filled_share:.0%} are needed to localize (a covered or dark camera?)"
+            )
 
     def encode(self, rasters: np.ndarray) -> np.ndarray:
         """(N, S, S) uint8 -> (N, D) float32 embeddings."""
@@ -468,6 +499,7 @@ class Localizer:
         rasters = np.asarray(rasters)
         for r in rasters:
             self.check_raster(r)
+            self.check_content(r)
         return self.measure(None, vote_k, allowed_nodes, rasters)
 
     def localize(self, raster: np.ndarray, vote_k: int = 1, allowed_nodes: np.ndarray | None = None) -> Measurement:

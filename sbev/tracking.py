@@ -93,6 +93,12 @@ class TrackConfig(BaseModel):
     use_sbev: bool = True
 
 
+def placed(meas: Measurement) -> bool:
+    """False for a registration that agreed nowhere (score 0: the query overlapped no reference
+    cell of its class, and its pose is the search window's corner, not a place)."""
+    return meas.score is None or not meas.score <= 0.0  # None (the regressor's pose) and NaN are not judged
+
+
 @dataclass(frozen=True)
 class StepResult:
     measurement: Measurement | None
@@ -175,30 +181,12 @@ def track_step(
     if measurement is not None:
         meas = measurement
     elif conf.use_sbev and (embedding is not None or raster is not None):
-        t = time.perf_counter()
         if raster is not None:
             localizer.check_raster(raster)
-        timings["encode"] = 0.0  # a direct measurement needs no embedding: the localizer encodes only if it must
-        allowed = allowed_nodes(localizer, filt, conf)
-        searched = len(localizer.nodes_map) if allowed is None else len(allowed)
-        seeded = conf.prior_seeded and allowed is not None
-        meas = localizer.measure(
-            None if embedding is None else embedding[None],
-            conf.vote_k,
-            allowed,
-            None if raster is None else raster[None],
-            filt.x[None] if seeded else None,
-            filt.P[None] if seeded and conf.prior_window_sigmas > 0 else None,
-            conf.prior_window_sigmas,
-            # not right after the filter refused a direct one: that says the filter is off. A refused
-            # node step says nothing of the prior (from the other lane it can read the wrong lane)
-            seeded
-            and (filt.rejected_in_row == 0 or filt.last_rejected_source != SOURCE_DIRECT)
-            and confident(filt, conf.direct_max_sigma_m, conf.direct_max_sigma_deg),
-            timings,
-        )[0]
-        timings["match_regress"] = (time.perf_counter() - t) * 1e3 - timings["encode"]
-    if meas is not None:
+        if raster is None or localizer.has_content(raster):  # a blank S-BEV says nothing: odometry alone
+            meas, searched = _measure_sbev(localizer, filt, conf, embedding, raster, timings)
+    if meas is not None and placed(meas):  # one placed nowhere is reported, not fused: it would start
+        # or move the filter to a place nothing was seen at
         t = time.perf_counter()
         floor = conf.min_sigma_direct if meas.direct else conf.min_sigma
         long_sigma = None
@@ -210,3 +198,36 @@ def track_step(
         timings["filter_update"] = (time.perf_counter() - t) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return StepResult(meas, accepted, searched, filt.x, filt.P, timings)
+
+
+def _measure_sbev(
+    localizer: Localizer,
+    filt: LocalizationFilter,
+    conf: TrackConfig,
+    embedding: np.ndarray | None,
+    raster: np.ndarray | None,
+    timings: dict[str, float],
+) -> tuple[Measurement, int]:
+    """The S-BEV's measurement, searched and seeded as the filter's state allows, and how many
+    nodes the search considered."""
+    t = time.perf_counter()
+    timings["encode"] = 0.0  # a direct measurement needs no embedding: the localizer encodes only if it must
+    allowed = allowed_nodes(localizer, filt, conf)
+    seeded = conf.prior_seeded and allowed is not None
+    meas = localizer.measure(
+        None if embedding is None else embedding[None],
+        conf.vote_k,
+        allowed,
+        None if raster is None else raster[None],
+        filt.x[None] if seeded else None,
+        filt.P[None] if seeded and conf.prior_window_sigmas > 0 else None,
+        conf.prior_window_sigmas,
+        # not right after the filter refused a direct one: that says the filter is off. A refused
+        # node step says nothing of the prior (from the other lane it can read the wrong lane)
+        seeded
+        and (filt.rejected_in_row == 0 or filt.last_rejected_source != SOURCE_DIRECT)
+        and confident(filt, conf.direct_max_sigma_m, conf.direct_max_sigma_deg),
+        timings,
+    )[0]
+    timings["match_regress"] = (time.perf_counter() - t) * 1e3 - timings["encode"]
+    return meas, len(localizer.nodes_map) if allowed is None else len(allowed)

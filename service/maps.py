@@ -63,7 +63,7 @@ def open_runtime(version: int, bundle: Bundle, fine_pose: str | None = None) -> 
     segmenter = bundle.segmenter(intra_op_threads=1)
     n = localizer.spec.size_px
     try:
-        localizer.localize(np.zeros((n, n), np.uint8))
+        localizer.localize(np.ones((n, n), np.uint8))  # filled: a blank S-BEV is refused before inference
         if segmenter is not None:
             segmenter.segment(np.zeros((48, 64, 3), np.uint8))
         stereo = StereoConfig.model_validate(bundle.manifest.stereo)

@@ -164,6 +164,23 @@ def test_a_direct_measurement_counts_as_much_as_its_registration_spread_says():
     assert off < 0.02 and pulled(0.1, direct=False) < 0.02  # the map's 12 m: hardly moved
 
 
+def test_a_registration_that_agreed_nowhere_is_reported_not_fused():
+    from types import SimpleNamespace
+
+    from sbev.localizer import Measurement
+    from sbev.tracking import TrackConfig, track_step
+
+    # score 0: the query overlapped no reference cell, its pose is the search window's corner
+    localizer = SimpleNamespace(covariance_vehicle=np.diag([1.0, 0.1**2, np.deg2rad(0.5) ** 2]))
+    pose = np.array([12.0, 5.0, 0.1])
+    for score, started in [(0.0, False), (0.3, True), (None, True)]:  # None: the regressor's pose (no score)
+        f = LocalizationFilter(FilterConfig())
+        r = track_step(
+            localizer, f, TrackConfig(), 0.0, 0.0, 0.0, measurement=Measurement(3, pose, pose, 1.0, (), score)
+        )
+        assert r.measurement is not None and f.initialised == started  # reported either way
+
+
 def test_a_refused_node_step_leaves_the_next_frame_direct_a_refused_direct_one_does_not():
     from types import SimpleNamespace
 
@@ -183,9 +200,10 @@ def test_a_refused_node_step_leaves_the_next_frame_direct_a_refused_direct_one_d
         reach_m=10.0,
         reach_rad=0.5,
         check_raster=lambda raster: None,
+        has_content=lambda raster: True,
         measure=measure,
     )
-    raster = np.zeros((4, 4), np.uint8)
+    raster = np.ones((4, 4), np.uint8)
     f = LocalizationFilter(FilterConfig(consensus_m=0.0, reanchor_after=0))
     f.initialise(np.zeros(3), 1.5, np.deg2rad(0.5))  # a prior of 1.5 m: wider than the node step's own error
     conf = TrackConfig()

@@ -109,6 +109,20 @@ def test_stateless_localize_of_an_sbev(http, tiny_sbevs):
     assert body["node"] == body["measurement"]["node"] and body["session_id"] is None
 
 
+def test_a_blank_sbev_is_refused_alone_and_left_out_of_a_session(http, tiny_sbevs):
+    # a covered or black camera: no cell filled. It was matched to a node all the same, and a
+    # session sent nothing but blank ones had its filter started from them.
+    blank = np.zeros_like(tiny_sbevs[0])
+    assert_error(http.post("/v1/localize", files=sbev_file(blank)), 422, "invalid_input", "cells filled")
+    sid = new_session(http)
+    for t in (1.0, 1.1, 1.2):
+        r = http.post(f"/v1/sessions/{sid}/frames", data=meta(t, speed_mps=0.0), files=sbev_file(blank))
+        assert r.status_code == 200, r.text
+        assert r.json()["measurement"] is None and r.json()["pose"] is None  # odometry alone: nothing to start from
+    r = http.post(f"/v1/sessions/{sid}/frames", data=meta(1.3, speed_mps=0.0), files=sbev_file(tiny_sbevs[10]))
+    assert r.status_code == 200 and r.json()["measurement"] is not None  # the camera back: measured again
+
+
 def test_initial_pose_and_gnss_start_the_filter(http):
     sid = new_session(http, initial_pose={"pose": {"x": 1.0, "y": 2.0, "theta": 0.5}, "sigma_xy_m": 1.0})
     s = http.get(f"/v1/sessions/{sid}").json()
