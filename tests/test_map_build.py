@@ -264,7 +264,7 @@ def test_a_map_made_before_registration_localizes_with_its_regressor(bundle_path
     assert bundle.manifest.fine_pose.method == "regressor"
     loc = Localizer(bundle)
     assert loc.registrar is None and np.allclose(loc.covariance_vehicle, m["measurement_covariance"])
-    raster = np.zeros((loc.spec.size_px,) * 2, np.uint8)
+    raster = np.ones((loc.spec.size_px,) * 2, np.uint8)  # filled: a blank one is refused
     assert loc.localize(raster).score is None
     with pytest.raises(BundleError, match="no measurement covariance for fine pose 'register'"):
         Localizer(bundle, fine_pose="register")
