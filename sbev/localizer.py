@@ -189,7 +189,7 @@ def fine_by_keyframes(
     return rel
 
 
-# The least share of an S-BEV's cells a measurement needs filled. The suites' S-BEVs fill 4 % or
+# The least share of an S-BEV's cells a measurement needs filled. The suites' S-BEVs fill 3.9 % or
 # more in every weather (fog's and night's sparsest frames); a blank one (a covered or black camera)
 # was matched all the same, registered against nothing (score 0), and a session sent nothing but
 # blank ones had its filter started from them.
