@@ -40,6 +40,7 @@ from sbev.localizer import (
     relocalize_after_node_step,
 )
 from sbev.pipeline import drive_sbev_array
+from sbev.provenance import software
 from sbev.register import KeyframeRefiner, Registrar
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig, read_segmenter_config
 from sbev.stereo import StereoConfig
@@ -624,6 +625,7 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
                 "covariance_frame": "vehicle (long, lat, theta)",
                 "drives": [str(p) for p in drive_paths],
                 "rig": drives[0].rig.model_dump(),
+                "software": software(),
             },
             "metrics": metrics,
             "timings_s": timings,

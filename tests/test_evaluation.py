@@ -50,6 +50,11 @@ def test_tiny_suite_end_to_end(tiny_eval):
     for errors, route in results["plots"].values():
         assert (out / errors).stat().st_size > 10_000 and (out / route).stat().st_size > 10_000
     assert r.stdout.count("| fog |") == 1  # the summary table
+    # what software made the report, the map it used and the drives (sbev.provenance)
+    assert results["config"]["software"]["numpy"] == np.__version__
+    assert results["config"]["map_software"] == results["config"]["software"]  # built in this run
+    drive = json.loads((Path(results["config"]["drives"]["fog"]) / "sim.json").read_text())
+    assert drive["software"]["opencv"] == results["config"]["software"]["opencv"]
 
 
 def _entries(cache: Path) -> list[str]:

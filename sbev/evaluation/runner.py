@@ -24,6 +24,7 @@ from sbev.evaluation.suite import DriveSpec, Suite
 from sbev.geometry import se2_relative
 from sbev.io import atomic_write_json
 from sbev.localizer import Localizer
+from sbev.provenance import software
 from sbev.sim.scene import SimConfig
 from sbev.topo import TopoConfig, TopoMap
 from sbev.tracking import TrackConfig
@@ -327,6 +328,9 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
         "map_frames": int(len(split.node)),
         "drives": {"map": [str(p) for p in map_paths], **{t.name: str(t.path) for t in tests}},
         "timings_s": timings,
+        "software": software(),
+        # a cached map may have been built elsewhere, by other package builds (sbev.provenance)
+        "map_software": base.manifest.training.get("software"),
     }
     out.mkdir(parents=True, exist_ok=True)
     report.write(out, suite, results, runs, base)

@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from sbev.datasets.vkitti2 import VKitti2Writer, write_frame_files
 from sbev.io import atomic_write_text
+from sbev.provenance import software
 from sbev.sim.classes import WORLD_COLORS
 from sbev.sim.scene import Scene, SimConfig, class_rgb
 from sbev.sim.vehicle import simulate_gnss, simulate_ins
@@ -83,6 +84,7 @@ def simulate(config: SimConfig, out: Path, workers: int = 1, progress: bool = Tr
                     "frames": int(len(plan.timestamps_s)),
                     "start_s_m": float(plan.s_m[0]),
                     "end_s_m": float(plan.s_m[-1]),
+                    "software": software(),
                 },
                 indent=2,
             )
