@@ -150,3 +150,12 @@ def test_cache_entries_are_whole(tiny_eval):
     for d in (cache / "drives").iterdir():
         assert (d / "sim.json").is_file()
     assert all(p.with_suffix(".json").is_file() for p in (cache / "sbev").glob("*.npy"))
+
+
+def test_a_node_accuracy_just_short_of_its_target_says_by_how_much():
+    from sbev.evaluation.report import shortfalls
+
+    suite = load_suite(SUITES / "tiny.json")
+    results = {"tests": {"fog": {"node_accuracy": 0.98992, "lane": 0, "weather": "fog"}}, "baselines": {}}
+    (line,) = shortfalls(suite, results)
+    assert "98.99%" in line and "short by 0.01 points" in line, line

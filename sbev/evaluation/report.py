@@ -66,9 +66,10 @@ def shortfalls(suite: Suite, results: dict) -> list[str]:
         other_lane = suite.rig == "car" and (r.get("lane") or 0) not in map_lanes
         key = "node_accuracy_other_lane" if other_lane else "node_accuracy"
         acc = r.get("node_accuracy")
-        if acc is not None and acc < TARGETS[key]:
+        if acc is not None and acc < TARGETS[key]:  # two decimals: one read 98.99 % as "99.0%, short by 0.0%"
             notes.append(
-                f"{name}: node accuracy {acc:.1%}, target {TARGETS[key]:.0%} (short by {TARGETS[key] - acc:.1%})"
+                f"{name}: node accuracy {acc:.2%}, target {TARGETS[key]:.0%} "
+                f"(short by {100 * (TARGETS[key] - acc):.2f} points)"
             )
         for k in ("mae_x_m", "mae_y_m", "mae_theta_deg", "fused_mae_lat_m", "fused_mae_long_m"):
             v = r.get(k)
