@@ -106,6 +106,7 @@ class LocalizationFilter:
         self.anchored = False  # an S-BEV measurement fused since the (re)start
         self.held: np.ndarray | None = None  # the S-BEV measurement waiting for one to agree, dead-reckoned
         self.held_t_s: float | None = None  # when it was measured
+        self.velocities: tuple[float, float] | None = None  # the last step's (speed m/s, yaw rate rad/s)
 
     @property
     def x(self) -> np.ndarray:
@@ -142,11 +143,19 @@ class LocalizationFilter:
         self._init(np.asarray(pose_map, dtype=np.float64), float(sigma_xy_m), float(sigma_theta_rad))
 
     def predict(self, t_s: float, speed_mps: float, yaw_rate_radps: float) -> None:
-        """Move the state to ``t_s`` with the velocities measured since the last step."""
+        """Move the state to ``t_s`` with the velocities of the last step, and keep these (the
+        frame's INS row, measured at ``t_s``) for the next: a frame's velocities carry the vehicle
+        to the next frame, as in ``integrate_odometry`` and the simulator's rows. Moved by its own
+        velocities, the filter ran a frame ahead of the vehicle: where the velocities change
+        (a sharp turn from standstill, KITTI 00 fog) it turned 6.5 degrees off in one frame."""
         _finite("velocities", speed_mps, yaw_rate_radps)
         dt = self._advance(t_s)
+        # no earlier step (a new filter, or a state saved before this was kept): the frame's own
+        carry = self.velocities if self.velocities is not None else (float(speed_mps), float(yaw_rate_radps))
+        self.velocities = (float(speed_mps), float(yaw_rate_radps))
         if not self.initialised or dt == 0.0:
             return
+        speed_mps, yaw_rate_radps = carry
         c = self.config
         if self.held is not None:
             self.held = _unicycle(self.held, speed_mps, yaw_rate_radps, dt)[0]
@@ -256,6 +265,7 @@ class LocalizationFilter:
                 "anchored": self.anchored,
                 "held": None if self.held is None else self.held.tolist(),
                 "held_t_s": self.held_t_s,
+                "velocities": None if self.velocities is None else list(self.velocities),
                 "config": {k: v for k, v in self.config.__dict__.items() if k != "gate_chi2"},
                 "gate_chi2": {str(k): v for k, v in self.config.gate_chi2.items()},
             }
@@ -293,6 +303,8 @@ class LocalizationFilter:
         f.anchored = bool(head.get("anchored", f.initialised))  # states saved before consensus: as they ran
         f.held = None if head.get("held") is None else np.array(head["held"], np.float64)
         f.held_t_s = head.get("held_t_s")
+        v = head.get("velocities")
+        f.velocities = None if v is None else (float(v[0]), float(v[1]))
         f._ekf.x = arrays[:3].reshape(3, 1).copy()
         f._ekf.P = arrays[3:].reshape(3, 3).copy()
         return f

@@ -47,6 +47,7 @@ class FrameMeta(BaseModel):
 
     model_config = _IN
     timestamp_s: float = Field(ge=0.0, le=1e11)
+    # the velocities measured at this frame: they carry the session's filter on to the next frame
     speed_mps: float = Field(0.0, ge=-100.0, le=100.0)
     yaw_rate_radps: float = Field(0.0, ge=-10.0, le=10.0)
     gnss: GnssFix | None = None

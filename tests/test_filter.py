@@ -317,3 +317,19 @@ def test_a_state_every_measurement_contradicts_is_doubted_and_re_anchored():
     assert all(fused[n + 1 :])  # ... fused once the one after agrees, and from then on
     assert abs(f.x[2] - truth[-1, 2]) < np.deg2rad(1.0) and np.hypot(*(f.x[:2] - truth[-1, :2])) < 0.5
     assert LocalizationFilter.from_bytes(f.to_bytes()).reanchors == 1
+
+
+def test_a_frames_velocities_carry_it_to_the_next_frame_as_dead_reckoning_does():
+    from sbev.datasets.drive import integrate_odometry
+
+    t = np.arange(6) * 0.1
+    speed = np.array([0.0, 0.0, 8.0, 8.0, 2.0, 0.0])  # turns from standstill, drives, brakes
+    yaw = np.array([0.0, 1.5, 1.5, 0.0, -0.5, 0.0])
+    dead_reckoned = integrate_odometry(t, speed, yaw)  # frame k-1's velocities carry it to frame k
+    f = LocalizationFilter()
+    f.initialise(np.zeros(3), 0.1, 0.01)
+    for k in range(len(t)):
+        f.predict(t[k], speed[k], yaw[k])
+        np.testing.assert_allclose(f.x, dead_reckoned[k], atol=1e-12, err_msg=f"frame {k}")
+    g = LocalizationFilter.from_bytes(f.to_bytes())  # the service keeps the velocities with the state
+    assert g.velocities == f.velocities == (0.0, 0.0)

@@ -5,7 +5,8 @@
     # frame timestamp_s x_m y_m sigma_m
     0 0.000000 12.3100 -4.0200 2.5000
 
-``ins.txt`` (vehicle-frame velocities)::
+``ins.txt`` (vehicle-frame velocities; a frame's row carries the vehicle to the next frame, as
+dead reckoning and the filter integrate it)::
 
     # frame timestamp_s speed_mps yaw_rate_radps
     0 0.000000 8.3120 0.0104
