@@ -150,12 +150,12 @@ class LocalizationFilter:
         (a sharp turn from standstill, KITTI 00 fog) it turned 6.5 degrees off in one frame."""
         _finite("velocities", speed_mps, yaw_rate_radps)
         dt = self._advance(t_s)
+        now = (float(speed_mps), float(yaw_rate_radps))
         # no earlier step (a new filter, or a state saved before this was kept): the frame's own
-        carry = self.velocities if self.velocities is not None else (float(speed_mps), float(yaw_rate_radps))
-        self.velocities = (float(speed_mps), float(yaw_rate_radps))
+        speed_mps, yaw_rate_radps = self.velocities if self.velocities is not None else now
+        self.velocities = now
         if not self.initialised or dt == 0.0:
             return
-        speed_mps, yaw_rate_radps = carry
         c = self.config
         if self.held is not None:
             self.held = _unicycle(self.held, speed_mps, yaw_rate_radps, dt)[0]
