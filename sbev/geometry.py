@@ -120,6 +120,18 @@ def path_length_m(poses: Array) -> float:
     return float(np.sum(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)))
 
 
+def se2_weighted_mean(poses: Array, weights: Array) -> Array:
+    """Weighted mean (3,) of nearby poses (N, 3): positions averaged, headings averaged as turns
+    from the first pose's (so 179 and -179 degrees average to 180, not 0)."""
+    poses = as_poses(poses)
+    w = np.asarray(weights, np.float64).reshape(-1)
+    if len(w) != len(poses) or not len(w) or np.any(w < 0) or w.sum() <= 0:
+        raise GeometryError(f"weights must be {len(poses)} non-negative values with a positive sum")
+    w = w / w.sum()
+    turns = wrap_angle(poses[:, 2] - poses[0, 2])
+    return np.array([w @ poses[:, 0], w @ poses[:, 1], wrap_angle(poses[0, 2] + w @ turns)])
+
+
 def covariance_map_from_vehicle(theta_rad: float, cov_vehicle: Array) -> Array:
     """A (longitudinal, lateral, heading) covariance of a pose with heading ``theta_rad``, turned
     into the map frame's (x, y, heading)."""

@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sbev.bev import BevSpec
 from sbev.errors import BevError
-from sbev.geometry import angle_diff, se2_compose, se2_relative
+from sbev.geometry import angle_diff, se2_compose, se2_relative, se2_weighted_mean
 
 # class id -> group (0 = not scored). Classes a segmenter confuses in bad weather share a group;
 # few groups keep the FFTs few. Lane markings have their own: they are the long thin lines that fix
@@ -87,7 +87,18 @@ class KeyframeConfig(BaseModel):
 
     spacing_m: float = Field(2.0, ge=0.0, description="the build keeps training frames this far apart (0: none)")
     search: RegisterConfig = RegisterConfig(search_x_m=1.5, search_y_m=1.0, search_deg=1.5)
-    candidates: int = Field(2, ge=1, le=8, description="nearest keyframes registered against; best agreement wins")
+    candidates: int = Field(2, ge=1, le=8, description="nearest keyframes registered against")
+    # Each keyframe's S-BEV carries its own stereo range errors; two seen from either side of the
+    # vehicle err apart, and their poses' mean errs less than the better one's (replays of KITTI 00
+    # fog, rain and night on one map: wrong nodes 31 -> 20, fog's raw longitudinal MAE 0.18 -> 0.12 m)
+    fuse_share: float = Field(
+        0.8,
+        gt=0.0,
+        le=1.0,
+        description="the near step refines every candidate whose coarse agreement is at least this share of "
+        "the best's, and averages the poses of those whose refined agreement is too, weighted by agreement "
+        "(1: the best alone)",
+    )
     max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
     max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
     cache_size: int = Field(64, ge=0, description="keyframe spectra kept (least recently used go)")
@@ -269,23 +280,59 @@ class Registrar:
         """Coarse registration against each node (from its guess; within its half-window when
         given: x m, y m and optionally heading rad, never wider than the config's), the fine pass
         against the best only: (index of the best node, its registration)."""
+        return self.register_close(query, nodes, guesses_rel, half_windows, 1.0)[0]
+
+    def register_close(
+        self,
+        query: np.ndarray,
+        nodes: list[int] | np.ndarray,
+        guesses_rel: list[np.ndarray] | np.ndarray,
+        half_windows: list[tuple[float, ...]] | np.ndarray | None,
+        share: float,
+    ) -> list[tuple[int, Registration]]:
+        """As ``register_best``, with the fine pass against every node whose coarse agreement is at
+        least ``share`` of the best's (the best alone where that is not positive): [(index of the
+        node, its registration)], best refined agreement first."""
         q_groups = self._lut[query]
         windows = half_windows if half_windows is not None else [None] * len(nodes)
         coarse = [
             self._coarse(q_groups, int(n), np.asarray(g, np.float64), w)
             for n, g, w in zip(nodes, guesses_rel, windows, strict=True)
         ]
-        i = int(np.argmax([c[0] for c in coarse]))
-        score, r, col, theta, spread_x_m = coarse[i]
+        scores = np.array([c[0] for c in coarse])
+        best = int(np.argmax(scores))
+        close = np.nonzero(scores >= share * scores[best])[0] if scores[best] > 0 else [best]
+        found = [
+            (
+                int(i),
+                self._refine(
+                    query, q_groups, int(nodes[i]), np.asarray(guesses_rel[i], np.float64), windows[i], coarse[i]
+                ),
+            )
+            for i in close
+        ]
+        return sorted(found, key=lambda f: -f[1].score)
+
+    def _refine(
+        self,
+        query: np.ndarray,
+        q_groups: np.ndarray,
+        node: int,
+        guess: np.ndarray,
+        half: tuple[float, ...] | None,
+        coarse: tuple[float, float, float, float, float],
+    ) -> Registration:
+        """A coarse optimum through the fine pass and the along pass."""
+        score, r, col, theta, spread_x_m = coarse
         if self.conf.fine:
-            score, r, col, theta = self._fine(q_groups, int(nodes[i]), r, col, theta)
+            score, r, col, theta = self._fine(q_groups, node, r, col, theta)
         # the spread along x stays that of all classes: the along profile's made the highway's
         # other lane over-confident in a replay (the issue note)
         if self._along_lut is not None:
-            r = self._along(query, int(nodes[i]), np.asarray(guesses_rel[i], np.float64), windows[i], r, col, theta)
+            r = self._along(query, node, guess, half, r, col, theta)
         m = self.spec.m_per_px
         # translation t (m) shows as a shift of (drow, dcol) = -(t_x, t_y) / m_per_px
-        return i, Registration(np.array([-r * m, -col * m, theta]), float(score), spread_x_m)
+        return Registration(np.array([-r * m, -col * m, theta]), float(score), spread_x_m)
 
     def _coarse(
         self, q_groups: np.ndarray, node: int, guess: np.ndarray, half: tuple[float, ...] | None = None
@@ -421,16 +468,24 @@ class KeyframeRefiner:
     ) -> KeyframeFit:
         """Each raster registered against the keyframes nearest its guess in ``poses_map`` (N, 3),
         within ``half_windows`` (N, 3: x m, y m, heading rad; never wider than the config's) where
-        given; NaN where no keyframe is near."""
+        given; NaN where no keyframe is near. The pose is the agreement-weighted mean of those
+        within ``fuse_share`` of the best (see ``KeyframeConfig``); score and spread are the best's."""
         out = np.full((len(rasters), 3), np.nan)
         scores, spreads = np.full(len(rasters), np.nan), np.full(len(rasters), np.nan)
         wins = self._windows(half_windows, len(rasters))
+        share = self.conf.fuse_share
         for i, (raster, pose) in enumerate(zip(rasters, np.asarray(poses_map, np.float64), strict=True)):
             ids = self.near(pose)
             if len(ids):
                 kf = self.poses_map[ids]
-                j, r = self._registrar.register_best(raster, ids, se2_relative(kf, pose[None]), [wins[i]] * len(ids))
-                out[i], scores[i], spreads[i] = se2_compose(kf[j], r.pose_rel), r.score, r.spread_x_m
+                close = self._registrar.register_close(
+                    raster, ids, se2_relative(kf, pose[None]), [wins[i]] * len(ids), share
+                )
+                agree = np.array([r.score for _, r in close])
+                keep = agree >= share * agree[0] if agree[0] > 0 else np.arange(len(close)) == 0
+                found = np.array([se2_compose(kf[j], r.pose_rel) for j, r in close])
+                out[i] = se2_weighted_mean(found[keep], agree[keep] if agree[0] > 0 else np.ones(1))
+                scores[i], spreads[i] = close[0][1].score, close[0][1].spread_x_m
         return KeyframeFit(out, scores, spreads)
 
     def _windows(self, half_windows: np.ndarray | None, n: int) -> np.ndarray:
@@ -456,13 +511,20 @@ class KeyframeRefiner:
     def relocalize(self, raster: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, float]:
         """Without a prior worth trusting: ``raster`` registered against each keyframe in ``ids``
         (a node's), from the keyframe's own pose, within the near step's translation window and
-        the ``relocalize_deg`` heading window; the best agreement wins. Pose (3,) in the map
-        frame and its score; NaN where ``ids`` is empty."""
+        the ``relocalize_deg`` heading window; the best agreement wins, and the near step
+        (``register``) runs from its pose. Pose (3,) in the map frame and its score; NaN where
+        ``ids`` is empty."""
         if not len(ids):
             return np.full(3, np.nan), float("nan")
         ids = np.asarray(ids)
         j, r = self._registrar.register_best(raster, ids, np.zeros((len(ids), 3)), [self._relocalize_window] * len(ids))
-        return se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
+        pose, score = se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
+        # the keyframe that agreed best may stand metres from the vehicle, and alone: the near step
+        # fuses the nearest ones (KITTI 00 on one map, Table II x MAE fog 0.44 -> 0.36 m, rain 0.21 -> 0.15)
+        near = self.register(raster[None], pose[None])
+        if np.isfinite(near.scores[0]):
+            pose, score = near.poses_map[0], float(near.scores[0])
+        return pose, score
 
     def refine(self, rasters: np.ndarray, poses_map: np.ndarray) -> np.ndarray:
         """Poses (N, 3) in the map frame, each registered against its nearest keyframes from

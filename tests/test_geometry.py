@@ -14,6 +14,7 @@ from sbev.geometry import (
     se2_inverse,
     se2_relative,
     se2_to_matrix,
+    se2_weighted_mean,
     wrap_angle,
 )
 
@@ -111,3 +112,13 @@ def test_a_covariance_given_new_sigmas_keeps_its_correlations():
     assert np.allclose(np.sqrt(np.diag(out)), [1.0, 3.0, 0.1])
     corr = lambda c: c / np.sqrt(np.outer(np.diag(c), np.diag(c)))  # noqa: E731
     assert np.allclose(corr(out), corr(cov))
+
+
+def test_weighted_mean_of_poses_averages_headings_across_the_wrap():
+    poses = np.array([[0.0, 0.0, np.deg2rad(179.0)], [2.0, 4.0, np.deg2rad(-179.0)]])
+    mean = se2_weighted_mean(poses, [1.0, 1.0])
+    assert np.allclose(mean[:2], [1.0, 2.0]) and np.isclose(abs(mean[2]), np.pi)
+    assert np.allclose(se2_weighted_mean(poses, [3.0, 1.0])[:2], [0.5, 1.0])
+    for bad in ([1.0], [-1.0, 2.0], [0.0, 0.0]):
+        with pytest.raises(GeometryError, match="weights"):
+            se2_weighted_mean(poses, bad)

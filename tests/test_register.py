@@ -269,3 +269,40 @@ def test_an_optimum_at_the_window_edge_is_flagged():
     # where no keyframe was near (NaN pose; a robot on the sidewalk of a car's map) nothing is at an edge
     poses[1] = np.nan
     assert list(refiner.at_edge(guess, poses, None)) == [False, False, True]
+
+
+def test_the_near_step_averages_keyframes_that_agree_alike_so_their_own_errors_cancel():
+    # two keyframes 2 m apart whose S-BEVs were each seen 0.5 m off their recorded poses, towards
+    # each other (stereo range errors of the mapping drive); the vehicle stands midway
+    ref = street(11)
+    poses_map = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    rasters = np.stack([seen_from(ref, np.array([0.5, 0.0, 0.0])), seen_from(ref, np.array([1.5, 0.0, 0.0]))])
+    truth = np.array([1.0, 0.0, 0.0])
+    query = seen_from(ref, truth)
+    start = truth + np.array([0.3, 0.2, 0.0])
+
+    def along_error(share: float) -> float:
+        refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig(fuse_share=share))
+        fit = refiner.register(query[None], start[None])
+        assert np.isfinite(fit.scores[0])
+        return abs(float(fit.poses_map[0, 0] - truth[0]))
+
+    assert along_error(1.0) > 0.35  # the better one alone carries its keyframe's error
+    assert along_error(0.8) < 0.15
+
+
+def test_register_close_refines_every_near_agreement_best_first():
+    ref = street(12)
+    reg = Registrar(
+        np.stack([ref, np.ascontiguousarray(street(13).T), seen_from(ref, np.array([1.0, 0.0, 0.0]))]),
+        SPEC,
+        NAMES,
+        RegisterConfig(),
+    )
+    query = seen_from(ref, np.array([0.5, 0.0, 0.0]))
+    guesses = np.zeros((3, 3))
+    close = reg.register_close(query, [0, 1, 2], guesses, None, 0.5)
+    assert {i for i, _ in close} == {0, 2}  # the crossing street agrees with little of it
+    assert [r.score for _, r in close] == sorted((r.score for _, r in close), reverse=True)
+    best = reg.register_best(query, [0, 1, 2], guesses)
+    assert best[0] == close[0][0] and np.allclose(best[1].pose_rel, close[0][1].pose_rel)
