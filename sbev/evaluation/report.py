@@ -119,8 +119,10 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
             "otherwise"
             + (
                 f", then against the {bundle.manifest.fine_pose.keyframes.candidates} nearest keyframes "
-                f"({bundle.manifest.fine_pose.keyframes.spacing_m:g} m apart), or, without a prior, every "
-                "keyframe of the node reached; while the filter's position sigma is below "
+                f"({bundle.manifest.fine_pose.keyframes.spacing_m:g} m apart; the poses of those agreeing within "
+                f"{bundle.manifest.fine_pose.keyframes.fuse_share:g} of the best averaged), or, without a prior, "
+                "every keyframe of the node reached, then the same from the best one's pose; while the filter's "
+                "position sigma is below "
                 f"{suite.track.direct_max_sigma_m:g} m and its heading sigma below "
                 f"{suite.track.direct_max_sigma_deg:g}°, straight against the keyframes near its prediction. "
                 "Table II relocalizes over the true node's keyframes"
