@@ -90,7 +90,7 @@ class KeyframeConfig(BaseModel):
     candidates: int = Field(2, ge=1, le=8, description="nearest keyframes registered against")
     # Each keyframe's S-BEV carries its own stereo range errors; two seen from either side of the
     # vehicle err apart, and their poses' mean errs less than the better one's (replays of KITTI 00
-    # fog, rain and night on one map: wrong nodes 31 -> 20, fog's raw longitudinal MAE 0.18 -> 0.12 m)
+    # fog, rain and night on one map: wrong nodes 31 -> 19, fog's raw longitudinal MAE 0.18 -> 0.12 m)
     fuse_share: float = Field(
         0.8,
         gt=0.0,
@@ -292,7 +292,7 @@ class Registrar:
     ) -> list[tuple[int, Registration]]:
         """As ``register_best``, with the fine pass against every node whose coarse agreement is at
         least ``share`` of the best's (the best alone where that is not positive): [(index of the
-        node, its registration)], best refined agreement first."""
+        node, its registration)] of those whose refined agreement is too, best first."""
         q_groups = self._lut[query]
         windows = half_windows if half_windows is not None else [None] * len(nodes)
         coarse = [
@@ -311,7 +311,9 @@ class Registrar:
             )
             for i in close
         ]
-        return sorted(found, key=lambda f: -f[1].score)
+        found.sort(key=lambda f: -f[1].score)
+        top = found[0][1].score
+        return [f for f in found if f[1].score >= share * top] if top > 0 else found[:1]
 
     def _refine(
         self,
@@ -481,10 +483,10 @@ class KeyframeRefiner:
                 close = self._registrar.register_close(
                     raster, ids, se2_relative(kf, pose[None]), [wins[i]] * len(ids), share
                 )
-                agree = np.array([r.score for _, r in close])
-                keep = agree >= share * agree[0] if agree[0] > 0 else np.arange(len(close)) == 0
                 found = np.array([se2_compose(kf[j], r.pose_rel) for j, r in close])
-                out[i] = se2_weighted_mean(found[keep], agree[keep] if agree[0] > 0 else np.ones(1))
+                # more than one only where all agree positively (register_close): weights > 0
+                agree = [r.score for _, r in close] if len(close) > 1 else [1.0]
+                out[i] = se2_weighted_mean(found, agree)
                 scores[i], spreads[i] = close[0][1].score, close[0][1].spread_x_m
         return KeyframeFit(out, scores, spreads)
 
