@@ -41,7 +41,7 @@ from sbev.localizer import (
 )
 from sbev.pipeline import drive_sbev_array
 from sbev.provenance import software
-from sbev.register import KeyframeRefiner, Registrar
+from sbev.register import KeyframeConfig, KeyframeRefiner, Registrar
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig, read_segmenter_config
 from sbev.stereo import StereoConfig
 from sbev.topo import TopoConfig, TopoMap, build_topo_map
@@ -290,16 +290,23 @@ def _node_frame_averages(sbev, frames: Frames, nodes_map: np.ndarray, conf: MapB
     return (out / np.maximum(count, 1)[:, None, None, None]).astype(np.float16)
 
 
-def _keyframes(frames: Frames, spacing_m: float) -> np.ndarray:
+def _keyframes(frames: Frames, conf: KeyframeConfig) -> np.ndarray:
     """Frame ids of the registration keyframes: training frames, in each drive's order, each at
-    least ``spacing_m`` from the last one kept (none when 0). Held-out frames never become one."""
-    if spacing_m <= 0:
+    least ``spacing_m`` from the last one kept or turned ``spacing_deg`` from it (none when
+    ``spacing_m`` is 0). Held-out frames never become one."""
+    if conf.spacing_m <= 0:
         return np.zeros(0, np.int64)
+    turn_rad = np.deg2rad(conf.spacing_deg) if conf.spacing_deg > 0 else np.inf
     keep: list[int] = []
     for d in np.unique(frames.drive):
         last = None
         for i in np.nonzero((frames.drive == d) & frames.train)[0]:
-            if last is None or np.hypot(*(frames.poses_map[i, :2] - frames.poses_map[last, :2])) >= spacing_m:
+            p = frames.poses_map[i]
+            if (
+                last is None
+                or np.hypot(*(p[:2] - frames.poses_map[last, :2])) >= conf.spacing_m
+                or abs(angle_diff(p[2], frames.poses_map[last, 2])) >= turn_rad
+            ):
                 keep.append(int(i))
                 last = i
     return np.array(keep, np.int64)
@@ -530,7 +537,7 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
         t = time.perf_counter()
         average = _node_frame_averages(sbev, frames, nodes_map, conf)
         np.save(staging / "node_average.npy", average.argmax(axis=-1).astype(np.uint8), allow_pickle=False)
-        kf = _keyframes(frames, conf.fine_pose.keyframes.spacing_m)
+        kf = _keyframes(frames, conf.fine_pose.keyframes)
         if len(kf):
             np.save(staging / "keyframes.npy", sbev[kf].astype(np.uint8), allow_pickle=False)
             np.save(staging / "keyframe_poses.npy", frames.poses_map[kf].astype(np.float64), allow_pickle=False)

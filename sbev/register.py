@@ -86,6 +86,12 @@ class KeyframeConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     spacing_m: float = Field(2.0, ge=0.0, description="the build keeps training frames this far apart (0: none)")
+    # At a corner the vehicle turns 20 degrees in 2 m: a query between two keyframes stood beyond the
+    # relocalizing heading window of both, and took a keyframe metres off (KITTI 00 on one map,
+    # Table II heading MAE morning 0.47 -> 0.19 deg with 4)
+    spacing_deg: float = Field(
+        4.0, ge=0.0, description="... or turned this far from the last one kept (0: distance alone)"
+    )
     search: RegisterConfig = RegisterConfig(search_x_m=1.5, search_y_m=1.0, search_deg=1.5)
     candidates: int = Field(2, ge=1, le=8, description="nearest keyframes registered against")
     # Each keyframe's S-BEV carries its own stereo range errors; two seen from either side of the
@@ -98,6 +104,15 @@ class KeyframeConfig(BaseModel):
         description="the near step refines every candidate whose coarse agreement is at least this share of "
         "the best's, and averages the poses of those whose refined agreement is too, weighted by agreement "
         "(1: the best alone)",
+    )
+    # the coarse pass runs on cells twice as large: of keyframes agreeing nearly alike there, the
+    # best may be metres off (KITTI 00 fog on one map, Table II x MAE 0.33 -> 0.27 m with 0.9)
+    relocalize_share: float = Field(
+        0.9,
+        gt=0.0,
+        le=1.0,
+        description="relocalizing, every keyframe whose coarse agreement is at least this share of the best's is "
+        "refined, and the best refined one is taken (1: the best coarse one)",
     )
     max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
     max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
@@ -513,13 +528,16 @@ class KeyframeRefiner:
     def relocalize(self, raster: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, float]:
         """Without a prior worth trusting: ``raster`` registered against each keyframe in ``ids``
         (a node's), from the keyframe's own pose, within the near step's translation window and
-        the ``relocalize_deg`` heading window; the best agreement wins, and the near step
-        (``register``) runs from its pose. Pose (3,) in the map frame and its score; NaN where
-        ``ids`` is empty."""
+        the ``relocalize_deg`` heading window; the best refined agreement of those within
+        ``relocalize_share`` wins, and the near step (``register``) runs from its pose. Pose (3,)
+        in the map frame and its score; NaN where ``ids`` is empty."""
         if not len(ids):
             return np.full(3, np.nan), float("nan")
         ids = np.asarray(ids)
-        j, r = self._registrar.register_best(raster, ids, np.zeros((len(ids), 3)), [self._relocalize_window] * len(ids))
+        windows = [self._relocalize_window] * len(ids)
+        j, r = self._registrar.register_close(
+            raster, ids, np.zeros((len(ids), 3)), windows, self.conf.relocalize_share
+        )[0]
         pose, score = se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
         # the keyframe that agreed best may stand metres from the vehicle, and alone: the near step
         # fuses the nearest ones (KITTI 00 on one map, Table II x MAE fog 0.44 -> 0.36 m, rain 0.21 -> 0.15)

@@ -18,6 +18,7 @@ from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_relative
 from sbev.localizer import Localizer, prior_window
 from sbev.pipeline import drive_sbevs
+from sbev.register import KeyframeConfig
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
 from sbev.sim.run import simulate
 from sbev.sim.scene import SimConfig
@@ -66,7 +67,10 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
     # training frames only, metres apart: a held-out frame is never its own reference
     assert len(kf_rasters) == len(kf_poses) > 5
     assert all(np.min(np.abs(train_poses - p).sum(axis=1)) < 1e-9 for p in kf_poses)
-    assert np.min(np.hypot(*np.diff(kf_poses[:, :2], axis=0).T)) >= m.fine_pose.keyframes.spacing_m - 1e-9
+    kc = m.fine_pose.keyframes
+    apart = np.hypot(*np.diff(kf_poses[:, :2], axis=0).T) >= kc.spacing_m - 1e-9
+    turned = np.abs(angle_diff(kf_poses[1:, 2], kf_poses[:-1, 2])) >= np.deg2rad(kc.spacing_deg) - 1e-9
+    assert np.all(apart | turned)
     for method, suffix in (("regressor", ""), ("register", "_register")):
         loc = Localizer(bundle, fine_pose=method)
         meas = loc.localize_batch(sbev[test])
@@ -112,6 +116,24 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
     err = np.linalg.norm(np.array([x.pose_map for x in direct])[:, :2] - d.poses_map[test, :2], axis=1)
     assert np.median(err) < np.hypot(0.4, 0.3)  # better than the prior it started from
     assert np.mean([x.node for x in direct] == frames.node[test]) > 0.9
+
+
+def test_keyframes_are_kept_by_distance_and_by_turn():
+    # 0.5 m steps: 10 m straight, then a corner turning 5 degrees a step; a held-out frame is never kept
+    heading = np.concatenate([np.zeros(20), np.deg2rad(5.0) * np.arange(1, 13)])
+    xy = np.cumsum(0.5 * np.stack([np.cos(heading), np.sin(heading)], axis=1), axis=0)
+    poses = np.column_stack([xy, heading])
+    train = np.ones(len(poses), bool)
+    train[25] = False
+    n = len(poses)
+    frames = build_mod.Frames(np.zeros(n, int), np.arange(n), poses, np.zeros(n, int), train)
+    by_distance = build_mod._keyframes(frames, KeyframeConfig(spacing_m=2.0, spacing_deg=0.0))
+    assert list(by_distance[:5]) == [0, 4, 8, 12, 16]  # every fourth along the straight
+    both = build_mod._keyframes(frames, KeyframeConfig(spacing_m=2.0, spacing_deg=4.0))
+    corner = both[both >= 20]
+    assert list(corner) == [20, 21, 22, 23, 24, 26, 27, 28, 29, 30, 31]  # every step turns 5 degrees; 25 is held out
+    assert list(both[:5]) == [0, 4, 8, 12, 16]  # the straight as before
+    assert len(build_mod._keyframes(frames, KeyframeConfig(spacing_m=0.0))) == 0  # none asked for
 
 
 def test_build_is_deterministic(drive, bundle_path, tmp_path):
