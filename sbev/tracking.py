@@ -66,11 +66,17 @@ class TrackConfig(BaseModel):
         "40 frames went through it, 4-7 m behind from 15 m past each node (replays: V2-rain node accuracy "
         "97.3 -> 98.7 %, V3->V2-fog 94.1 -> 96.2 %)",
     )
-    direct_max_sigma_deg: float = Field(1.0, ge=0.0)
+    # Where S-BEVs come rarely (the same-run test measures one frame in five) the heading sigma stays
+    # above 1 deg between them, and every one went through the node step, metres along the highway's
+    # look-alike stretches (replays of the highway same-run: 17 of 89 direct with 1, 84 with 2)
+    direct_max_sigma_deg: float = Field(2.0, ge=0.0)
     min_sigma_direct: tuple[float, float, float] = Field(
-        (1.0, 0.3, 2.0),
+        (0.5, 0.3, 2.0),
         description="as min_sigma, for measurements registered straight from a confident prior: their "
-        "errors are local (no node step to slide metres along the road), so they may count for more",
+        "errors are local (no node step to slide metres along the road), so they may count for more. With "
+        "1 m the odometry's scale error outweighed them: the filter ran 0.5 m ahead of measurements right "
+        "to 0.05 m (replays with direct_max_sigma_deg 2, highway same-run: fused longitudinal MAE 0.50 -> "
+        "0.30 m; KITTI 00 same-run 0.10 -> 0.04 m)",
     )
     min_sigma: tuple[float, float, float] = Field(
         (2.4, 0.3, 2.0),
