@@ -67,8 +67,8 @@ class TrackConfig(BaseModel):
         "97.3 -> 98.7 %, V3->V2-fog 94.1 -> 96.2 %)",
     )
     # Where S-BEVs come rarely (the same-run test measures one frame in five) the heading sigma stays
-    # above 1 deg between them, and every one went through the node step, metres along the highway's
-    # look-alike stretches (replays of the highway same-run: 17 of 89 direct with 1, 84 with 2)
+    # above 1 deg between them, and most went through the node step, which slid metres along the
+    # highway's look-alike stretches (replays of the highway same-run: 17 of 89 direct with 1, 84 with 2)
     direct_max_sigma_deg: float = Field(2.0, ge=0.0)
     min_sigma_direct: tuple[float, float, float] = Field(
         (0.5, 0.3, 2.0),
