@@ -46,12 +46,36 @@ def random_delta(rng: np.random.Generator, rotate_deg: float, lateral_m: float, 
     )
 
 
-def photometric(image: np.ndarray, rng: np.random.Generator, conf: PhotometricConf | None = None) -> np.ndarray:
-    """Generic camera changes on a uint8 RGB image: gamma, contrast, white balance, exposure (now and
-    then a dim one lit from the bottom centre, as headlights light a road), haze towards a pale grey
-    that grows up the image, blur and noise. None of it is rendered from a weather of the suites."""
+def _lighting(
+    img: np.ndarray, rng: np.random.Generator, conf: PhotometricConf, labels: np.ndarray | None
+) -> np.ndarray:
+    """Light that differs across the image: a gain and tint per labelled class (surfaces facing a
+    low sun or away from it), and a smooth field of gains (shadows, light falling off)."""
+    if labels is not None and rng.random() < conf.surface_p:
+        classes = np.unique(labels)
+        gains = np.ones((int(classes.max()) + 1, 3), np.float32)
+        gains[classes] = rng.uniform(*conf.surface_gain, (len(classes), 1)) * rng.uniform(0.85, 1.15, (len(classes), 3))
+        img = img * gains[labels]
+    if rng.random() < conf.shade_p:
+        h, w = img.shape[:2]
+        knots = rng.uniform(*conf.shade_gain, (3, 5)).astype(np.float32)
+        img = img * cv2.resize(knots, (w, h), interpolation=cv2.INTER_CUBIC)[..., None]
+    return img
+
+
+def photometric(
+    image: np.ndarray,
+    rng: np.random.Generator,
+    conf: PhotometricConf | None = None,
+    labels: np.ndarray | None = None,
+) -> np.ndarray:
+    """Generic camera changes on a uint8 RGB image: light that differs across the image (per class of
+    ``labels`` (H, W) where given, and a smooth field), gamma, contrast, white balance, exposure (now
+    and then a dim one lit from the bottom centre, as headlights light a road), haze towards a pale
+    grey that grows up the image, blur and noise. None of it is rendered from a weather of the suites."""
     conf = conf or PhotometricConf()
-    img = image.astype(np.float32) / 255.0
+    img = _lighting(image.astype(np.float32) / 255.0, rng, conf, labels)
+    img = np.clip(img, 0.0, 1.0)
     img = img ** rng.uniform(*conf.gamma)
     img = (img - 0.5) * rng.uniform(*conf.contrast) + 0.5
     img = img * rng.uniform(*conf.channel_gain, 3)

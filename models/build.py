@@ -195,7 +195,7 @@ def _train_segmenter(
         order = rng.permutation(len(images))
         for start in range(0, len(order), c.batch_size):
             sel = order[start : start + c.batch_size]
-            batch = np.stack([photometric(images[j], rng, c.photometric) for j in sel])
+            batch = np.stack([photometric(images[j], rng, c.photometric, labels[j]) for j in sel])
             target = labels[sel].astype(np.int64)
             if rng.random() < 0.5:
                 batch, target = batch[:, :, ::-1], target[:, :, ::-1]

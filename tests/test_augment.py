@@ -19,6 +19,8 @@ PLAIN = PhotometricConf(
     haze_p=0.0,
     blur_p=0.0,
     noise_sigma=0.0,
+    surface_p=0.0,
+    shade_p=0.0,
 )
 
 
@@ -50,6 +52,26 @@ def test_white_balance_changes_channels_apart():
     conf = PLAIN.model_copy(update={"channel_gain": (0.6, 1.4)})
     out = photometric(grey(100), np.random.default_rng(4), conf).reshape(-1, 3).mean(axis=0)
     assert out.max() - out.min() > 5
+
+
+def test_each_labelled_class_is_lit_on_its_own():
+    labels = np.zeros((60, 200), np.uint8)
+    labels[:, 100:] = 3
+    conf = PLAIN.model_copy(update={"surface_p": 1.0, "surface_gain": (0.4, 1.8)})
+    out = photometric(grey(100), np.random.default_rng(5), conf, labels).astype(float)
+    left, right = out[:, :100].reshape(-1, 3), out[:, 100:].reshape(-1, 3)
+    assert np.ptp(left, axis=0).max() <= 1 and np.ptp(right, axis=0).max() <= 1  # one gain per class
+    assert np.abs(left.mean(axis=0) - right.mean(axis=0)).max() > 5
+    untouched = photometric(grey(100), np.random.default_rng(5), conf).astype(float)  # no labels: no such change
+    assert np.ptp(untouched) <= 1
+
+
+def test_shade_varies_smoothly_across_the_image():
+    conf = PLAIN.model_copy(update={"shade_p": 1.0, "shade_gain": (0.35, 1.6)})
+    out = photometric(grey(120), np.random.default_rng(6), conf).astype(float)[..., 0]
+    assert np.ptp(out) > 20
+    step = max(np.abs(np.diff(out, axis=1)).max(), np.abs(np.diff(out, axis=0)).max())
+    assert step < np.ptp(out) / 5  # no edges: neighbours differ far less than the image's range
 
 
 def test_input_norm_makes_the_segmenter_blind_to_exposure_and_tint():
