@@ -51,12 +51,13 @@ def _lighting(
 ) -> np.ndarray:
     """Light that differs across the image: a gain and tint per labelled class (surfaces facing a
     low sun or away from it), and a smooth field of gains (shadows, light falling off)."""
-    if labels is not None and rng.random() < conf.surface_p:
+    # no draw where a change is off: the random stream, so the segmenter, stays that of a config without it
+    if labels is not None and conf.surface_p > 0 and rng.random() < conf.surface_p:
         classes = np.unique(labels)
         gains = np.ones((int(classes.max()) + 1, 3), np.float32)
         gains[classes] = rng.uniform(*conf.surface_gain, (len(classes), 1)) * rng.uniform(0.85, 1.15, (len(classes), 3))
         img = img * gains[labels]
-    if rng.random() < conf.shade_p:
+    if conf.shade_p > 0 and rng.random() < conf.shade_p:
         h, w = img.shape[:2]
         knots = rng.uniform(*conf.shade_gain, (3, 5)).astype(np.float32)
         img = img * cv2.resize(knots, (w, h), interpolation=cv2.INTER_CUBIC)[..., None]

@@ -34,11 +34,14 @@ class PhotometricConf(BaseModel):
     # took sunlit facades for poles and shaded road for nothing (KITTI 00 sunset at its corner:
     # 43 % of pixels right, morning there 79 %). A global gain cannot teach that; one per labelled
     # class, and a smooth field across the image, can, without rendering any weather of the suites
-    # (KITTI 00 suite's drives, every 25th frame, with 18 epochs: pixel accuracy sunset 0.73 -> 0.86,
-    # fog 0.76 -> 0.85, snow 0.71 -> 0.77, night 0.84 -> 0.88, the mapping drive 0.91 -> 0.92).
-    surface_p: float = Field(0.8, ge=0.0, le=1.0, description="chance an image's classes get a gain each")
+    # (KITTI 00 suite's drives, every 25th frame, surface_p 0.8, shade_p 0.7, 18 epochs: pixel
+    # accuracy sunset 0.73 -> 0.86, fog 0.76 -> 0.85, snow 0.71 -> 0.77). Off by default: on the
+    # highway that segmenter labelled the other lane's fog as static_other (4286 cells an S-BEV,
+    # 620 before), its S-BEVs registered 0.8 m ahead, and the filter slid up to 15 m along the road
+    # (node accuracy 99.0 -> 77.7 %; README, "Segmenter lighting augmentation").
+    surface_p: float = Field(0.0, ge=0.0, le=1.0, description="chance an image's classes get a gain each")
     surface_gain: Range = Field((0.4, 1.8), description="that gain (times a tint per channel in 0.85..1.15)")
-    shade_p: float = Field(0.7, ge=0.0, le=1.0)
+    shade_p: float = Field(0.0, ge=0.0, le=1.0)
     shade_gain: Range = Field(
         (0.35, 1.6), description="gains at the knots of a coarse 3 x 5 grid, smoothly interpolated across the image"
     )
@@ -50,7 +53,7 @@ class SegmenterConf(BaseModel):
     input_hw: tuple[int, int] = (96, 320)
     width: int = Field(16, ge=4)
     epochs: int = Field(
-        18, ge=1, description="the augmentation is strong: 8 left clear weather under-fitted, 12 the lighting's"
+        12, ge=1, description="the augmentation is strong: 8 left clear weather under-fitted (with the lighting, 18)"
     )
     batch_size: int = 8
     lr: float = 2e-3
