@@ -66,6 +66,16 @@ def test_each_labelled_class_is_lit_on_its_own():
     assert np.ptp(untouched) <= 1
 
 
+def test_labels_change_nothing_while_the_lighting_is_off():
+    labels = np.zeros((60, 200), np.uint8)
+    labels[:, 100:] = 3
+    img = np.random.default_rng(0).integers(0, 256, (60, 200, 3), dtype=np.uint8)
+    off = PhotometricConf()  # the defaults: surface_p and shade_p 0
+    with_labels, without = np.random.default_rng(7), np.random.default_rng(7)
+    assert np.array_equal(photometric(img, with_labels, off, labels), photometric(img, without, off))
+    assert with_labels.random() == without.random()  # the same draws were taken
+
+
 def test_shade_varies_smoothly_across_the_image():
     conf = PLAIN.model_copy(update={"shade_p": 1.0, "shade_gain": (0.35, 1.6)})
     out = photometric(grey(120), np.random.default_rng(6), conf).astype(float)[..., 0]
