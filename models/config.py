@@ -32,14 +32,15 @@ class PhotometricConf(BaseModel):
     noise_sigma: float = Field(0.04, ge=0.0, description="at most, on a 0..1 image")
     # A low sun lights each surface by how it faces it: the segmenter trained on one clear drive
     # took sunlit facades for poles and shaded road for nothing (KITTI 00 sunset at its corner:
-    # 43 % of pixels right, morning there 79 %). A global gain cannot teach that; one per labelled
-    # class, and a smooth field across the image, can, without rendering any weather of the suites
-    # (KITTI 00 suite's drives, every 25th frame, surface_p 0.8, shade_p 0.7, 18 epochs: pixel
-    # accuracy sunset 0.73 -> 0.86, fog 0.76 -> 0.85, snow 0.71 -> 0.77). Off by default: on the
-    # highway that segmenter labelled the other lane's fog as static_other (4286 cells an S-BEV,
-    # 620 before), its S-BEVs registered 0.8 m ahead, and the filter slid up to 15 m along the road
-    # (node accuracy 99.0 -> 77.7 %; README, "Segmenter lighting augmentation").
-    surface_p: float = Field(0.0, ge=0.0, le=1.0, description="chance an image's classes get a gain each")
+    # 43 % of pixels right, morning there 79 %). A global gain cannot teach that; a gain per
+    # labelled class can, without rendering any weather of the suites (KITTI 00 suite's drives,
+    # every 25th frame, 18 epochs: pixel accuracy sunset 0.73 -> 0.85, fog 0.76 -> 0.83, snow
+    # 0.71 -> 0.77). The smooth field of gains across the image (shade_p) is off by default: with
+    # it the highway's other-lane fog drive had 11 % of its road labelled static_other (3.8 % with
+    # the field alone, 0.2 % with the class gain alone, 0 % with neither), its S-BEVs registered
+    # 0.8 m ahead, and the filter slid up to 15 m along the road (node accuracy 99.0 -> 77.7 %;
+    # README, "Segmenter lighting augmentation").
+    surface_p: float = Field(0.8, ge=0.0, le=1.0, description="chance an image's classes get a gain each")
     surface_gain: Range = Field((0.4, 1.8), description="that gain (times a tint per channel in 0.85..1.15)")
     shade_p: float = Field(0.0, ge=0.0, le=1.0)
     shade_gain: Range = Field(
@@ -53,7 +54,10 @@ class SegmenterConf(BaseModel):
     input_hw: tuple[int, int] = (96, 320)
     width: int = Field(16, ge=4)
     epochs: int = Field(
-        12, ge=1, description="the augmentation is strong: 8 left clear weather under-fitted (with the lighting, 18)"
+        18,
+        ge=1,
+        description="the augmentation is strong: 8 left clear weather under-fitted; with the lighting gains 12 did "
+        "(sunset pixel accuracy 0.84, 18: 0.86)",
     )
     batch_size: int = 8
     lr: float = 2e-3

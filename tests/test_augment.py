@@ -70,7 +70,7 @@ def test_labels_change_nothing_while_the_lighting_is_off():
     labels = np.zeros((60, 200), np.uint8)
     labels[:, 100:] = 3
     img = np.random.default_rng(0).integers(0, 256, (60, 200, 3), dtype=np.uint8)
-    off = PhotometricConf()  # the defaults: surface_p and shade_p 0
+    off = PhotometricConf(surface_p=0.0, shade_p=0.0)  # a map built before these options trains as it did
     with_labels, without = np.random.default_rng(7), np.random.default_rng(7)
     assert np.array_equal(photometric(img, with_labels, off, labels), photometric(img, without, off))
     assert with_labels.random() == without.random()  # the same draws were taken
