@@ -33,14 +33,14 @@ class PhotometricConf(BaseModel):
     # A low sun lights each surface by how it faces it: the segmenter trained on one clear drive
     # took sunlit facades for poles and shaded road for nothing (KITTI 00 sunset at its corner:
     # 43 % of pixels right, morning there 79 %). A global gain cannot teach that; a gain per
-    # labelled class can, without rendering any weather of the suites (KITTI 00 suite's drives,
-    # every 25th frame, 18 epochs: pixel accuracy sunset 0.73 -> 0.85, fog 0.76 -> 0.83, snow
-    # 0.71 -> 0.77). The smooth field of gains across the image (shade_p) is off by default: with
-    # it the highway's other-lane fog drive had 11 % of its road labelled static_other (3.8 % with
-    # the field alone, 0.2 % with the class gain alone, 0 % with neither), its S-BEVs registered
-    # 0.8 m ahead, and the filter slid up to 15 m along the road (node accuracy 99.0 -> 77.7 %;
+    # labelled class (surface_p) and a smooth field across the image (shade_p) can, without
+    # rendering any weather of the suites (KITTI 00 suite's drives, every 25th frame, 18 epochs:
+    # sunset pixel accuracy 0.73 -> 0.86 with both, 0.85 with the class gain alone). Both off by
+    # default: from the highway's other lane in fog their S-BEVs register ahead of the truth and
+    # the filter follows (both: 11 % of that drive's road labelled static_other, node accuracy
+    # 99.0 -> 77.7 %, fused longitudinal 0.17 -> 8.46 m; the class gain alone: 96.6 %, 0.86 m;
     # README, "Segmenter lighting augmentation").
-    surface_p: float = Field(0.8, ge=0.0, le=1.0, description="chance an image's classes get a gain each")
+    surface_p: float = Field(0.0, ge=0.0, le=1.0, description="chance an image's classes get a gain each")
     surface_gain: Range = Field((0.4, 1.8), description="that gain (times a tint per channel in 0.85..1.15)")
     shade_p: float = Field(0.0, ge=0.0, le=1.0)
     shade_gain: Range = Field(
@@ -54,7 +54,7 @@ class SegmenterConf(BaseModel):
     input_hw: tuple[int, int] = (96, 320)
     width: int = Field(16, ge=4)
     epochs: int = Field(
-        18,
+        12,
         ge=1,
         description="the augmentation is strong: 8 left clear weather under-fitted; with the lighting gains 12 did "
         "(sunset pixel accuracy 0.84, 18: 0.86)",
