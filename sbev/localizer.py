@@ -21,7 +21,7 @@ import numpy as np
 from sbev.bundle import Bundle, BundleError
 from sbev.errors import BevError
 from sbev.geometry import se2_compose, se2_relative, wrap_angle
-from sbev.register import FinePoseConfig, KeyframeRefiner, Registrar
+from sbev.register import FinePoseConfig, KeyframeCoarse, KeyframeRefiner, Registrar
 from sbev.topo import TopoConfig, TopoMap
 
 
@@ -209,6 +209,7 @@ class Localizer:
         k: int = 5,
         fine_pose: str | None = None,
         min_filled_share: float = MIN_FILLED_SHARE,
+        keyframe_coarse: KeyframeCoarse = "each",
     ):
         import faiss
         import onnxruntime as ort
@@ -251,6 +252,7 @@ class Localizer:
                 m.class_names,
                 m.fine_pose.keyframes,
                 relocalize_deg=m.fine_pose.search.search_deg,
+                coarse=keyframe_coarse,
             )
             self._keyframes_of_node = keyframes_by_node(self.topo, keyframes[1])
         opts = ort.SessionOptions()

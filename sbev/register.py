@@ -9,11 +9,12 @@ every translation is scored at once by an FFT cross-correlation summed over clas
 
 so a shift that lays road on building loses what one that lays road on road wins. The position
 along x is then searched again, near that optimum, with dashes and posts alone (``along_classes``).
-numpy, OpenCV and scipy.fft, no training; thread-safe (references are cached under a lock).
+numpy and OpenCV, no training; thread-safe (references are cached under a lock).
 """
 
 from __future__ import annotations
 
+import functools
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -21,7 +22,6 @@ from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
-import scipy.fft as sfft
 from pydantic import BaseModel, ConfigDict, Field
 
 from sbev.bev import BevSpec
@@ -75,6 +75,10 @@ class RegisterConfig(BaseModel):
     along_window_m: float = Field(
         1.5, gt=0.0, description="half-window of that search, around the position all classes found"
     )
+
+
+# how the near step searches headings: against each keyframe, or the nearest alone (KeyframeRefiner)
+KeyframeCoarse = Literal["each", "nearest"]
 
 
 class KeyframeConfig(BaseModel):
@@ -151,28 +155,48 @@ def pix_from_vehicle(spec: BevSpec) -> np.ndarray:
     return np.array([[0.0, -1.0 / m, n / 2 - 0.5], [-1.0 / m, 0.0, n - 0.5], [0.0, 0.0, 1.0]])
 
 
-def _move(raster: np.ndarray, spec: BevSpec, theta_rad: float, shift_rc: tuple[int, int] = (0, 0)) -> np.ndarray:
+def _move(
+    raster: np.ndarray, spec: BevSpec, theta_rad: float, shift_rc: tuple[int, int] = (0, 0), margin: int = 0
+) -> np.ndarray:
     """The raster turned by ``theta`` about the vehicle, then shifted by whole cells:
     out(v) = in(R(-theta) (v - s)). A vehicle at (t, theta) in a node's frame sees the node's
-    view as the turned raster shifted by t."""
+    view as the turned raster shifted by t. With a ``margin``, the (S, S) result lies that many
+    cells inside a zero border."""
     c, s = np.cos(-theta_rad), np.sin(-theta_rad)
-    pix = pix_from_vehicle(spec)
-    turn = pix @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.linalg.inv(pix)
-    shift = np.array([[1.0, 0.0, -shift_rc[1]], [0.0, 1.0, -shift_rc[0]], [0.0, 0.0, 1.0]])
-    n = spec.size_px
-    return cv2.warpAffine(
+    pix, inv = _pix_and_inverse(spec)
+    turn = pix @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ inv
+    shift = np.array([[1.0, 0.0, -shift_rc[1] - margin], [0.0, 1.0, -shift_rc[0] - margin], [0.0, 0.0, 1.0]])
+    n = spec.size_px + 2 * margin
+    out = cv2.warpAffine(
         raster, (turn @ shift)[:2], (n, n), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0
     )
+    if margin:  # what the move carries beyond the (S, S) raster is dropped, as without a margin
+        out[:margin], out[-margin:], out[:, :margin], out[:, -margin:] = 0, 0, 0, 0
+    return out
 
 
-def _channels(groups: np.ndarray, table: np.ndarray, factor: int) -> np.ndarray:
-    """(S, S) group ids -> (S/f, S/f, G) float32 shares of each group per (f x f) block;
-    ``table`` is the (G + 1, G) one-hot of each group id (row 0: unscored, all zero)."""
-    hot = np.take(table, groups, axis=0)
-    if factor > 1:
-        s = groups.shape[0] // factor
-        hot = cv2.resize(hot, (s, s), interpolation=cv2.INTER_AREA).reshape(s, s, table.shape[1])
-    return hot
+@functools.lru_cache(maxsize=8)
+def _pix_and_inverse(spec: BevSpec) -> tuple[np.ndarray, np.ndarray]:
+    pix = pix_from_vehicle(spec)
+    return pix, np.linalg.inv(pix)
+
+
+@functools.lru_cache(maxsize=8)
+def _block_ids(size_px: int, factor: int, n_groups: int) -> np.ndarray:
+    """(S, S) int64: the (S/f)^2 (G + 1)-bins of each cell's block, for ``_channels``."""
+    block = np.arange(size_px) // factor
+    return (block[:, None] * (size_px // factor) + block[None, :]) * (n_groups + 1)
+
+
+def _channels(groups: np.ndarray, n_groups: int, factor: int) -> np.ndarray:
+    """(S, S) group ids -> (G, S/f, S/f) float32 shares of each group 1..G per (f x f) block."""
+    if factor == 1:
+        return (groups[None] == np.arange(1, n_groups + 1, dtype=groups.dtype)[:, None, None]).astype(np.float32)
+    s = groups.shape[0] // factor
+    counts = np.bincount(
+        (_block_ids(groups.shape[0], factor, n_groups) + groups).ravel(), minlength=s * s * (n_groups + 1)
+    )
+    return counts.reshape(s * s, n_groups + 1)[:, 1:].T.reshape(n_groups, s, s).astype(np.float32) * (1.0 / factor**2)
 
 
 def _vertex(a: float, b: float, c: float) -> float:
@@ -181,20 +205,31 @@ def _vertex(a: float, b: float, c: float) -> float:
     return 0.0 if d >= 0 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
 
 
+def _spectrum(plane: np.ndarray, pad: int) -> np.ndarray:
+    """OpenCV's packed (CCS) real DFT of one (S, S) plane zero-padded to (pad, pad)."""
+    n = plane.shape[0]
+    padded = cv2.copyMakeBorder(plane, 0, pad - n, 0, pad - plane.shape[1], cv2.BORDER_CONSTANT, value=0)
+    return cv2.dft(padded, nonzeroRows=n)
+
+
 class _Level:
-    """One resolution: padded FFT size and the spectra of a reference."""
+    """One resolution: padded DFT size and the spectra of a reference. OpenCV's real DFT, a plane
+    at a time: about four times faster here than scipy's over a (P, P, G) stack, and empty query
+    planes are skipped."""
 
     def __init__(self, channels: np.ndarray, pad: int, weight: float):
-        spectra = sfft.rfft2(channels, s=(pad, pad), axes=(0, 1), workers=1)  # (P, P/2+1, G)
+        spectra = np.stack([_spectrum(c, pad) for c in channels])  # (G, P, P) packed
         self.pad = pad
         # score = (1 + w) sum_g A_g Q_g - w (sum_g A_g)(sum_g Q_g) = sum_g Q_g [(1 + w) A_g - w sum_h A_h]
-        self.kernel = np.ascontiguousarray((1.0 + weight) * spectra - weight * spectra.sum(axis=2, keepdims=True))
+        self.kernel = np.ascontiguousarray((1.0 + weight) * spectra - weight * spectra.sum(axis=0, keepdims=True))
 
     def scores(self, query: np.ndarray) -> np.ndarray:
-        """score[drow, dcol] (circular indices) of the query shifted by (drow, dcol) cells."""
-        q = np.conj(sfft.rfft2(query, s=(self.pad, self.pad), axes=(0, 1), workers=1))
-        spec = np.einsum("ijg,ijg->ij", self.kernel, q)
-        return sfft.irfft2(spec, s=(self.pad, self.pad), workers=1)
+        """score[drow, dcol] (circular indices) of the query (G, S, S) shifted by (drow, dcol) cells."""
+        acc = np.zeros((self.pad, self.pad), np.float32)
+        present = query.reshape(len(query), -1).any(axis=1)  # an empty plane's spectrum is zero
+        for g in np.flatnonzero(present):
+            acc += cv2.mulSpectrums(self.kernel[g], _spectrum(query[g], self.pad), 0, conjB=True)
+        return cv2.idft(acc, flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
 
 
 def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float, float, float, np.ndarray]:
@@ -208,6 +243,42 @@ def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float,
     at = lambda dr, dc: float(score[(r + dr) % pad, (c + dc) % pad])  # noqa: E731
     dr, dc = _vertex(at(-1, 0), at(0, 0), at(1, 0)), _vertex(at(0, -1), at(0, 0), at(0, 1))
     return float(window[i, j]), r + dr, c + dc, window.max(axis=1)
+
+
+def _counted_peak(
+    reference: np.ndarray, margin: int, query: np.ndarray, weight: float, window: int
+) -> tuple[float, float, float]:
+    """Peak (score, row shift, column shift; cells, refined by a parabola) of ``query``'s
+    agreement with ``reference`` over shifts within ``window`` cells, both group ids inside a
+    zero border of ``margin`` > ``window`` cells; counted over the query's occupied cells: for a
+    few shifts at full resolution this is several times cheaper than a correlation by DFT, and exact."""
+    if query.shape != reference.shape:
+        raise BevError(f"query {query.shape} and reference {reference.shape} differ")
+    base = np.flatnonzero(query)
+    groups = query.ravel()[base]
+    width = reference.shape[1]
+    flat = reference.ravel()
+
+    def at(shifts: np.ndarray) -> np.ndarray:  # (K, 2) row, column shifts -> (K,) scores
+        seen = flat[base[None, :] + (shifts[:, 0] * width + shifts[:, 1])[:, None]]
+        agree = (seen == groups).view(np.uint8).sum(axis=1, dtype=np.int32)  # a bool sum is several times slower
+        return (1.0 + weight) * agree - weight * (seen > 0).view(np.uint8).sum(axis=1, dtype=np.int32)
+
+    d = np.arange(-window, window + 1)
+    grid = np.stack(np.meshgrid(d, d, indexing="ij"), axis=-1).reshape(-1, 2)
+    score = at(grid).reshape(len(d), len(d))
+    i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+    around = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)]) + (i, j)
+    inside = ((around >= 0) & (around < len(d))).all(axis=1)
+    near = np.empty(4)
+    near[inside] = score[around[inside, 0], around[inside, 1]]
+    if not inside.all():
+        near[~inside] = at(around[~inside] - window)
+    return (
+        float(score[i, j]),
+        i - window + _vertex(near[0], score[i, j], near[1]),
+        j - window + _vertex(near[2], score[i, j], near[3]),
+    )
 
 
 def spread(profile: np.ndarray, step_m: float, temperature: float) -> float:
@@ -249,20 +320,19 @@ class Registrar:
             raise BevError(f"along_classes {', '.join(unknown)} are not classes of this map")
         along = np.isin(np.asarray(class_names), conf.along_classes)
         self._along_lut = np.where(along, self._lut, 0).astype(np.uint8) if conf.along_classes else None
-        self._table = np.eye(int(self._lut.max()) + 1, dtype=np.float32)[:, 1:]
+        self._n_groups = int(self._lut.max())
         self._references = references
         # spectra per reference; bounded where references are many (keyframes), least recent out
-        self._cache: OrderedDict[int, tuple[_Level, _Level | None]] = OrderedDict()
+        self._cache: OrderedDict[int, tuple[_Level, np.ndarray | None]] = OrderedDict()
         self._cache_size = cache_size
         self._lock = threading.Lock()
         n, f = spec.size_px, conf.coarse_factor
         # correlation is circular: the pad must exceed the raster by the largest shift searched.
         # The coarse pass searches around the guess, the fine one around a query pre-shifted there.
         self._reach_c = int(np.ceil(max(conf.search_x_m, conf.search_y_m) / (spec.m_per_px * f))) + 2
-        self._pad_c = sfft.next_fast_len(n // f + self._reach_c + 1, real=True)
-        self._pad_f = sfft.next_fast_len(n + f + self.FINE_WINDOW + 2, real=True)
+        self._pad_c = cv2.getOptimalDFTSize(n // f + self._reach_c + 1)
 
-    def _levels(self, node: int) -> tuple[_Level, _Level | None]:
+    def _levels(self, node: int) -> tuple[_Level, np.ndarray | None]:
         with self._lock:
             got = self._cache.get(node)
             if got is not None:
@@ -270,8 +340,8 @@ class Registrar:
         if got is None:
             g = self._lut[self._references[node]]
             w = self.conf.mismatch_weight
-            coarse = _Level(_channels(g, self._table, self.conf.coarse_factor), self._pad_c, w)
-            fine = _Level(_channels(g, self._table, 1), self._pad_f, w) if self.conf.fine else None
+            coarse = _Level(_channels(g, self._n_groups, self.conf.coarse_factor), self._pad_c, w)
+            fine = np.pad(g, self.FINE_WINDOW + 1) if self.conf.fine else None  # for _counted_peak
             got = (coarse, fine)
             with self._lock:
                 self._cache[node] = got
@@ -304,16 +374,23 @@ class Registrar:
         guesses_rel: list[np.ndarray] | np.ndarray,
         half_windows: list[tuple[float, ...]] | np.ndarray | None,
         share: float,
+        first_heading_rel: np.ndarray | None = None,
     ) -> list[tuple[int, Registration]]:
         """As ``register_best``, with the fine pass against every node whose coarse agreement is at
         least ``share`` of the best's (the best alone where that is not positive): [(index of the
-        node, its registration)] of those whose refined agreement is too, best first."""
+        node, its registration)] of those whose refined agreement is too, best first.
+        ``first_heading_rel`` (len(nodes),): the first node's heading in each node's frame (rad);
+        the coarse pass then searches headings against the first node alone, and against the
+        others at its optimum's heading alone (for references seen from nearly one place)."""
         q_groups = self._lut[query]
         windows = half_windows if half_windows is not None else [None] * len(nodes)
-        coarse = [
-            self._coarse(q_groups, int(n), np.asarray(g, np.float64), w)
-            for n, g, w in zip(nodes, guesses_rel, windows, strict=True)
-        ]
+        coarse = []
+        for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
+            g = np.asarray(g, np.float64)
+            if first_heading_rel is not None and k > 0:
+                g = np.array([g[0], g[1], coarse[0][3] + first_heading_rel[k]])
+                w = (self.conf.search_x_m, self.conf.search_y_m, 0.0) if w is None else (w[0], w[1], 0.0)
+            coarse.append(self._coarse(q_groups, int(n), g, w))
         scores = np.array([c[0] for c in coarse])
         best = int(np.argmax(scores))
         close = np.nonzero(scores >= share * scores[best])[0] if scores[best] > 0 else [best]
@@ -374,7 +451,7 @@ class Registrar:
         thetas = float(guess[2]) + np.deg2rad(c.coarse_step_deg) * np.arange(-steps, steps + 1)
         scores = []
         for k, theta in enumerate(thetas):
-            q = _channels(_move(q_groups, spec, float(theta), (pre[0] * f, pre[1] * f)), self._table, f)
+            q = _channels(_move(q_groups, spec, float(theta), (pre[0] * f, pre[1] * f)), self._n_groups, f)
             s, r, col, profile = _peak(level.scores(q), rows, cols)
             scores.append(s)
             if s > best[0]:
@@ -388,14 +465,13 @@ class Registrar:
         self, q_groups: np.ndarray, node: int, r: float, col: float, theta: float
     ) -> tuple[float, float, float, float]:
         """The coarse optimum refined at full resolution: a few cells and three headings around it."""
-        level = self._levels(node)[1]
-        step = self.conf.fine_step_deg
+        reference = self._levels(node)[1]
+        step, w, weight = self.conf.fine_step_deg, self.FINE_WINDOW, self.conf.mismatch_weight
         pre = (int(round(r)), int(round(col)))
-        w = np.arange(-self.FINE_WINDOW, self.FINE_WINDOW + 1)
         found = []
         for dt in (-step, 0.0, step):
             th = theta + np.deg2rad(dt)
-            s, dr, dc, _ = _peak(level.scores(_channels(_move(q_groups, self.spec, th, pre), self._table, 1)), w, w)
+            s, dr, dc = _counted_peak(reference, w + 1, _move(q_groups, self.spec, th, pre, w + 1), weight, w)
             found.append((s, pre[0] + dr, pre[1] + dc, th))
         scores = [x[0] for x in found]
         i = int(np.argmax(scores))
@@ -432,10 +508,12 @@ class Registrar:
         shifts = np.arange(int(np.floor(lo)), int(np.ceil(hi)) + 1)
         if not len(shifts):
             return r
-        at_r = rows_q[None, :] + shifts[:, None]  # (shifts, cells)
-        at_c = np.broadcast_to(cols_q + int(round(col)), at_r.shape)
-        inside = (at_r >= 0) & (at_r < n) & (at_c >= 0) & (at_c < n)
-        seen = np.where(inside, ref[np.clip(at_r, 0, n - 1), np.clip(at_c, 0, n - 1)], 0)
+        cols_q = cols_q + int(round(col))
+        keep = (cols_q >= 0) & (cols_q < n)  # cells shifted off the raster's sides see nothing
+        rows_q, cols_q, groups_q = rows_q[keep], cols_q[keep], groups_q[keep]
+        reach = int(max(abs(shifts[0]), abs(shifts[-1])))
+        ref = np.pad(ref, ((reach, reach), (0, 0)))  # nor do those shifted off its ends
+        seen = ref.ravel()[(rows_q[None, :] + shifts[:, None] + reach) * n + cols_q[None, :]]  # (shifts, cells)
         profile = (1.0 + w) * (seen == groups_q).sum(axis=1) - w * (seen > 0).sum(axis=1)
         k = int(np.argmax(profile))
         if profile[k] <= 0:  # nothing of them agrees anywhere in the window
@@ -461,11 +539,16 @@ class KeyframeRefiner:
         class_names: tuple[str, ...],
         conf: KeyframeConfig,
         relocalize_deg: float = 0.0,
+        coarse: KeyframeCoarse = "each",
     ):
         if len(rasters) != len(poses_map) or poses_map.shape[1:] != (3,):
             raise BevError(f"keyframes: {len(rasters)} rasters but poses of shape {poses_map.shape}")
         self.poses_map = np.asarray(poses_map, np.float64)
         self.conf = conf
+        # "nearest": the near step searches headings against the nearest keyframe alone, the others
+        # at its heading (their coarse pass is most of a tracked frame's time: 17 -> 12 ms a frame
+        # on KITTI 00, raw lateral error +3 mm; the README's service section)
+        self.coarse = coarse
         # headings reach the node step's window when relocalizing; the near step passes its own
         search = conf.search.model_copy(update={"search_deg": max(conf.search.search_deg, relocalize_deg)})
         self._near_window = (conf.search.search_x_m, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
@@ -496,7 +579,12 @@ class KeyframeRefiner:
             if len(ids):
                 kf = self.poses_map[ids]
                 close = self._registrar.register_close(
-                    raster, ids, se2_relative(kf, pose[None]), [wins[i]] * len(ids), share
+                    raster,
+                    ids,
+                    se2_relative(kf, pose[None]),
+                    [wins[i]] * len(ids),
+                    share,
+                    angle_diff(kf[0, 2], kf[:, 2]) if self.coarse == "nearest" else None,
                 )
                 found = np.array([se2_compose(kf[j], r.pose_rel) for j, r in close])
                 # more than one only where all agree positively (register_close): weights > 0

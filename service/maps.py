@@ -29,6 +29,7 @@ from sbev.bundle import Bundle, BundleError, load_bundle, sha256_file
 from sbev.errors import SbevError
 from sbev.io import atomic_write_json
 from sbev.localizer import Localizer
+from sbev.register import KeyframeCoarse
 from sbev.stereo import StereoConfig
 from service.errors import Conflict, Invalid, NotFound
 
@@ -57,9 +58,11 @@ class MapRuntime:
         return len(self.bundle.manifest.class_names)
 
 
-def open_runtime(version: int, bundle: Bundle, fine_pose: str | None = None) -> MapRuntime:
+def open_runtime(
+    version: int, bundle: Bundle, fine_pose: str | None = None, keyframe_coarse: KeyframeCoarse = "each"
+) -> MapRuntime:
     """Start the models and index and run one probe inference through all of them."""
-    localizer = Localizer(bundle, intra_op_threads=1, fine_pose=fine_pose)
+    localizer = Localizer(bundle, intra_op_threads=1, fine_pose=fine_pose, keyframe_coarse=keyframe_coarse)
     segmenter = bundle.segmenter(intra_op_threads=1)
     n = localizer.spec.size_px
     try:
@@ -75,9 +78,10 @@ def open_runtime(version: int, bundle: Bundle, fine_pose: str | None = None) -> 
 class MapStore:
     """Thread-safe; mutations are serialised by one lock, reads of the active map take none."""
 
-    def __init__(self, root: Path, fine_pose: str | None = None):
+    def __init__(self, root: Path, fine_pose: str | None = None, keyframe_coarse: KeyframeCoarse = "each"):
         self.root = Path(root)
         self.fine_pose = fine_pose  # None: each map's own
+        self.keyframe_coarse = keyframe_coarse
         (self.root / "versions").mkdir(parents=True, exist_ok=True)
         (self.root / "incoming").mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
@@ -113,7 +117,9 @@ class MapStore:
             else:  # extracted into tmp and validated there, once
                 bundle = load_bundle(archive, workdir=Path(tmp))
                 staged = bundle.root
-            open_runtime(0, bundle, self.fine_pose)  # probe: refuse a map that cannot answer a frame
+            open_runtime(
+                0, bundle, self.fine_pose, self.keyframe_coarse
+            )  # probe: refuse a map that cannot answer a frame
             digest = sha256_file(archive) if archive.is_file() else None
             with self._lock:
                 version = self._next_version()
@@ -191,7 +197,7 @@ class MapStore:
 
     def _open(self, version: int) -> MapRuntime:
         try:
-            return open_runtime(version, load_bundle(self._dir(version)), self.fine_pose)
+            return open_runtime(version, load_bundle(self._dir(version)), self.fine_pose, self.keyframe_coarse)
         except BundleError as exc:
             raise Invalid(f"map version {version}: {exc}") from None
 

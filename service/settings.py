@@ -9,6 +9,7 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from sbev.register import KeyframeCoarse
 from service.errors import SettingsError
 
 
@@ -39,6 +40,11 @@ class Settings(BaseSettings):
     grace_s: float = Field(5.0, ge=0, description="shutdown: time for requests in flight to finish")
     fine_pose: Literal["map", "regressor", "register"] = Field(
         "map", description="fine pose of S-BEV measurements: the map's own (its manifest), or one named"
+    )
+    keyframe_coarse: KeyframeCoarse = Field(
+        "each",
+        description="registration's near step: a coarse heading search against each keyframe, or against the "
+        "nearest alone (about 30 % less server time per tracked frame, a few mm more lateral error)",
     )
 
     @field_validator("api_keys", mode="before")

@@ -193,12 +193,13 @@ def test_a_narrow_window_keeps_an_ambiguous_street_to_the_plausible_shift():
     assert np.abs(out.pose_rel[:2] - rel[:2]).max() < 0.3
 
 
-def test_keyframe_refinement_recovers_the_pose_from_a_metre_off():
+@pytest.mark.parametrize("coarse", ["each", "nearest"])
+def test_keyframe_refinement_recovers_the_pose_from_a_metre_off(coarse):
     ref = street(8)
     # two keyframes: the street seen from (0, 0, 0) and from 2 m further on, both in the map frame
     poses = np.array([[10.0, 5.0, 0.3], [10.0 + 2 * np.cos(0.3), 5.0 + 2 * np.sin(0.3), 0.3]])
     rasters = np.stack([ref, seen_from(ref, np.array([2.0, 0.0, 0.0]))])
-    refiner = KeyframeRefiner(rasters, poses, SPEC, NAMES, KeyframeConfig())
+    refiner = KeyframeRefiner(rasters, poses, SPEC, NAMES, KeyframeConfig(), coarse=coarse)
     truth_rel = np.array([2.6, 0.3, np.deg2rad(0.8)])  # seen from keyframe 0's frame
     truth = se2_compose(poses[0], truth_rel)
     query = seen_from(ref, truth_rel)
@@ -281,14 +282,38 @@ def test_the_near_step_averages_keyframes_that_agree_alike_so_their_own_errors_c
     query = seen_from(ref, truth)
     start = truth + np.array([0.3, 0.2, 0.0])
 
-    def along_error(share: float) -> float:
-        refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig(fuse_share=share))
+    def along_error(share: float, coarse: str = "each") -> float:
+        refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig(fuse_share=share), coarse=coarse)
         fit = refiner.register(query[None], start[None])
         assert np.isfinite(fit.scores[0])
         return abs(float(fit.poses_map[0, 0] - truth[0]))
 
     assert along_error(1.0) > 0.35  # the better one alone carries its keyframe's error
     assert along_error(0.8) < 0.15
+    assert along_error(0.8, "nearest") < 0.15  # the others searched at the nearest's heading still average
+
+
+def test_the_nearest_coarse_searches_headings_against_the_nearest_keyframe_alone(monkeypatch):
+    ref = street(11)
+    poses_map = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, np.deg2rad(1.0)]])
+    rasters = np.stack([ref, seen_from(ref, np.array([2.0, 0.0, np.deg2rad(1.0)]))])
+    query = seen_from(ref, np.array([1.6, 0.1, np.deg2rad(0.6)]))
+    for coarse, windows in (("each", [1.5, 1.5]), ("nearest", [1.5, 0.0])):
+        refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig(), coarse=coarse)
+        seen = []
+        real = refiner._registrar._coarse
+
+        def spy(q, node, guess, half=None, real=real, seen=seen):
+            seen.append((node, float(np.rad2deg(half[2])), float(guess[2])))
+            return real(q, node, guess, half)
+
+        monkeypatch.setattr(refiner._registrar, "_coarse", spy)
+        fit = refiner.register(query[None], np.array([[1.5, 0.0, 0.0]]))
+        assert [n for n, _, _ in seen] == [1, 0]  # nearest first
+        assert [w for _, w, _ in seen] == pytest.approx(windows)
+        if coarse == "nearest":  # keyframe 0 is searched at the heading found against keyframe 1, in its own frame
+            assert np.rad2deg(seen[1][2]) == pytest.approx(0.6, abs=0.5)
+        assert np.hypot(*(fit.poses_map[0, :2] - [1.6, 0.1])) < 0.3
 
 
 def test_register_close_refines_every_near_agreement_best_first():
@@ -306,3 +331,46 @@ def test_register_close_refines_every_near_agreement_best_first():
     assert [r.score for _, r in close] == sorted((r.score for _, r in close), reverse=True)
     best = reg.register_best(query, [0, 1, 2], guesses)
     assert best[0] == close[0][0] and np.allclose(best[1].pose_rel, close[0][1].pose_rel)
+
+
+def _agreement_by_brute_force(ref: np.ndarray, query: np.ndarray, shift_rc: tuple[int, int], weight: float) -> float:
+    """(1 + w) [classes agree] - w [both occupied], cell by cell, the query shifted by ``shift_rc``."""
+    n = ref.shape[0]
+    total = 0.0
+    for r, c in zip(*np.nonzero(query), strict=True):
+        rr, cc = r + shift_rc[0], c + shift_rc[1]
+        if 0 <= rr < n and 0 <= cc < n and ref[rr, cc]:
+            total += 1.0 if ref[rr, cc] == query[r, c] else -weight
+    return total
+
+
+def test_the_correlation_and_the_cell_count_agree_with_a_brute_force_count():
+    from sbev.register import _channels, _counted_peak, _Level
+
+    rng = np.random.default_rng(5)
+    n, groups, weight = 24, 6, 0.7
+    ref = np.where(rng.random((n, n)) < 0.6, rng.integers(1, groups + 1, (n, n)), 0).astype(np.uint8)
+    query = np.where(rng.random((n, n)) < 0.5, rng.integers(1, groups + 1, (n, n)), 0).astype(np.uint8)
+    query[:, :3] = 0  # a group-free border and an absent group: empty planes are skipped
+    query[query == 4] = 0
+    scores = _Level(_channels(ref, groups, 1), 32, weight).scores(_channels(query, groups, 1))
+    for shift in [(0, 0), (2, -1), (-3, 4), (5, 5)]:
+        assert scores[shift[0] % 32, shift[1] % 32] == pytest.approx(
+            _agreement_by_brute_force(ref, query, shift, weight), abs=1e-3
+        )
+    # the count's peak is the best whole shift within its window, moved by a parabola
+    m, w = 3, 2
+    best, dr, dc = _counted_peak(np.pad(ref, m), m, np.pad(query, m), weight, w)
+    brute = {
+        (r, c): _agreement_by_brute_force(ref, query, (r, c), weight)
+        for r in range(-w, w + 1)
+        for c in range(-w, w + 1)
+    }
+    top = max(brute, key=brute.get)
+    assert best == pytest.approx(brute[top])
+    assert abs(dr - top[0]) <= 0.5 and abs(dc - top[1]) <= 0.5
+    # block shares: every coarse cell's shares sum to its occupied share
+    coarse = _channels(ref, groups, 2)
+    assert coarse.shape == (groups, n // 2, n // 2)
+    occupied = (ref > 0).reshape(n // 2, 2, n // 2, 2).mean(axis=(1, 3))
+    np.testing.assert_allclose(coarse.sum(axis=0), occupied, atol=1e-6)

@@ -102,16 +102,29 @@ def test_wire_messages_come_from_the_proto(monkeypatch, tmp_path):
         wire.proto_root()
 
 
-def test_the_fine_pose_setting_picks_each_maps_localizer(tiny_bundle, tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    "env, field, good, bad",
+    [
+        ("SBEV_FINE_POSE", "fine_pose", "regressor", "nope"),
+        ("SBEV_KEYFRAME_COARSE", "keyframe_coarse", "nearest", "fastest"),
+    ],
+)
+def test_the_localizer_settings_are_checked(monkeypatch, env, field, good, bad):
+    monkeypatch.setenv(env, good)
+    assert getattr(load_settings(), field) == good
+    monkeypatch.setenv(env, bad)
+    with pytest.raises(SettingsError, match=field):
+        load_settings()
+
+
+def test_the_localizer_settings_pick_each_maps_localizer(tiny_bundle, tmp_path):
     from service.maps import MapStore
 
-    monkeypatch.setenv("SBEV_FINE_POSE", "regressor")
-    assert load_settings().fine_pose == "regressor"
-    monkeypatch.setenv("SBEV_FINE_POSE", "nope")
-    with pytest.raises(SettingsError, match="fine_pose"):
-        load_settings()
     for fine_pose, method in ((None, "register"), ("regressor", "regressor")):  # None: the map's own
         store = MapStore(tmp_path / f"store-{method}", fine_pose)
         store.activate(store.add_file(tiny_bundle, "test")["version"])
         loc = store.active.localizer
         assert loc.fine_pose == method and (loc.registrar is None) == (method == "regressor")
+    store = MapStore(tmp_path / "store-nearest", None, "nearest")
+    store.activate(store.add_file(tiny_bundle, "test")["version"])
+    assert store.active.localizer.refiner.coarse == "nearest"

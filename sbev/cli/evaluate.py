@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from sbev.errors import ConfigError
+from sbev.register import KeyframeCoarse
 
 
 def run_eval(suite_path: Path, out: Path, workers: int, cache: Path | None) -> None:
@@ -28,6 +29,7 @@ def run_localize(
     vote_k: int,
     gnss: bool,
     fine_pose: str | None = None,
+    keyframe_coarse: KeyframeCoarse = "each",
 ) -> None:
     from sbev.bundle import load_bundle
     from sbev.datasets import open_drive
@@ -44,7 +46,9 @@ def run_localize(
         raise ConfigError(f"--out {out}: write the trajectory to a .tum or .txt file")
     bundle = load_bundle(bundle_path)
     m = bundle.manifest
-    loc = Localizer(bundle, k=max(5, vote_k), fine_pose=fine_pose)  # before the slow part: a bad choice fails now
+    loc = Localizer(
+        bundle, k=max(5, vote_k), fine_pose=fine_pose, keyframe_coarse=keyframe_coarse
+    )  # before the slow part: a bad choice fails now
     drive = open_drive(drive_path)
     segmenter = bundle.segmenter()
     if segmenter is None:

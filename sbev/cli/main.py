@@ -14,6 +14,7 @@ import typer
 from pydantic import ValidationError
 
 from sbev.errors import SbevError
+from sbev.register import KeyframeCoarse
 from service.errors import ServiceError
 
 app = typer.Typer(
@@ -279,11 +280,15 @@ def localize_cmd(
     fine_pose: Annotated[
         str | None, typer.Option(help="regressor or register (default: the map's own, see its manifest)")
     ] = None,
+    keyframe_coarse: Annotated[
+        KeyframeCoarse,
+        typer.Option(help="registration's near step: heading search against each keyframe, or the nearest alone"),
+    ] = "each",
 ) -> None:
     """Localize every frame of a drive against a map and write the trajectory (TUM, for evo)."""
     from sbev.cli.evaluate import run_localize
 
-    run_localize(bundle, drive, out, use_filter, gated, vote_k, gnss, fine_pose)
+    run_localize(bundle, drive, out, use_filter, gated, vote_k, gnss, fine_pose, keyframe_coarse)
 
 
 @app.command("serve")

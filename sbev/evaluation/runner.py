@@ -282,7 +282,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     t = time.perf_counter()
     results: dict = {"tests": {}, "fine_pose": {}, "ablations": {}, "baselines": {}, "retrieval": {}, "oracle": {}}
     runs: dict[str, TestRun] = {}
-    loc = Localizer(base, k=max(5, suite.track.vote_k))
+    loc = Localizer(base, k=max(5, suite.track.vote_k), keyframe_coarse=suite.keyframe_coarse)
     mapf = _map_frames(cache, base, map_paths, split, progress) if set(suite.baselines) - {"gnss"} else None
     for test in tests:
         _log(progress, f"test {test.name}: {len(test.scored)} frames")
@@ -311,7 +311,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
         if name == "base":
             continue
         bundle = load_bundle(path)
-        vloc = Localizer(bundle, k=max(5, suite.track.vote_k))
+        vloc = Localizer(bundle, k=max(5, suite.track.vote_k), keyframe_coarse=suite.keyframe_coarse)
         section = results["oracle"] if oracle else results["ablations"]
         section[name.removeprefix("oracle:")] = {}
         for test in tests:

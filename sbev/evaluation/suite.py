@@ -13,6 +13,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from sbev.errors import ConfigError
+from sbev.register import KeyframeCoarse
 from sbev.tracking import TrackConfig
 
 BASELINES = ("gnss", "sbev-pixels", "rgb-global", "orb")
@@ -88,6 +89,9 @@ class Suite(_Strict):
         [], description="also run with ground-truth labels and/or depth, as separate rows"
     )
     track: TrackConfig = TrackConfig()
+    keyframe_coarse: KeyframeCoarse = Field(
+        "each", description="registration's near step: heading search against each keyframe or the nearest alone"
+    )
     retrieval_rows: bool = Field(True, description="measure nn, vote, gated and gated+vote as separate rows")
     baselines: list[Literal["gnss", "sbev-pixels", "rgb-global", "orb"]] = list(BASELINES)
     orb_every: int = Field(5, ge=1, description="the ORB baseline runs on every n-th test frame (it is slow)")
