@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from sbev.bev import BevAccumulator, BevSpec, project_to_vehicle
 from sbev.camera import RIG_PRESETS
+from sbev.register import KeyframeCoarse
 from sbev.scenes import PlanarStreet
 from sbev.stereo import StereoConfig, StereoMatcher, bad_pixel_rate, end_point_error
 
@@ -89,3 +92,60 @@ def bench_bev(spec: BevSpec | None = None, frames: int = 50, step_m: float = 1.0
         "frames_timed": frames,
         "spec": spec.model_dump(),
     }
+
+
+def _stats_ms(ms: np.ndarray) -> dict:
+    if not len(ms):
+        return {"frames": 0, "mean": None, "p50": None, "p90": None}
+    return {
+        "frames": int(len(ms)),
+        "mean": float(ms.mean()),
+        "p50": float(np.median(ms)),
+        "p90": float(np.percentile(ms, 90)),
+    }
+
+
+def bench_localize(
+    map_path: Path, drive_path: Path, cache: Path, keyframe_coarse: KeyframeCoarse = "each", progress: bool = True
+) -> dict:
+    """A drive's S-BEVs (the map's camera pipeline, cached as ``sbev eval`` caches them) through
+    one session's ``track_step``, one thread, with its INS and GNSS: server time per frame by the
+    step it took (direct registration from the filter's prior, or the node step), and the
+    accuracy that time bought where the drive has ground truth."""
+    from sbev.bundle import load_bundle
+    from sbev.datasets import open_drive
+    from sbev.evaluation.cache import bundle_sbevs
+    from sbev.evaluation.metrics import end_to_end, node_accuracy
+    from sbev.evaluation.replay import replay
+    from sbev.localizer import Localizer
+    from sbev.provenance import software
+    from sbev.topo import TopoConfig, TopoMap
+    from sbev.tracking import TrackConfig
+
+    bundle = load_bundle(map_path)
+    drive = open_drive(drive_path)
+    loc = Localizer(bundle, keyframe_coarse=keyframe_coarse)
+    odometry = "ins" if drive.ins is not None and len(drive.ins.frame) == len(drive) else "auto"
+    rasters, camera_ms = bundle_sbevs(cache, drive_path, bundle, (), odometry, progress)
+    run = replay(loc, drive, TrackConfig(), rasters=rasters)
+    measured = run.node >= 0
+    out = {
+        "map": str(map_path),
+        "drive": str(drive_path),
+        "frames": len(drive),
+        "fine_pose": loc.fine_pose,
+        "keyframe_coarse": keyframe_coarse,
+        "ms_per_frame": _stats_ms(run.ms),
+        "ms_direct": _stats_ms(run.ms[measured & run.direct]),
+        "ms_node_step": _stats_ms(run.ms[measured & ~run.direct]),
+        "camera_ms_per_frame": camera_ms,
+        "note": "one thread, S-BEVs made beforehand; ms: track_step (filter, encoder, search, registration)",
+        "machine": {"cpu_count": os.cpu_count()},
+        "software": software(),
+    }
+    if drive.poses_map is not None:
+        true_node = TopoMap(bundle.nodes_map, TopoConfig(**bundle.manifest.topo)).assign(drive.poses_map).node
+        out["node_accuracy"] = node_accuracy(run.node, true_node)
+        out.update(end_to_end("raw", drive.poses_map, run.pose_raw))
+        out.update(end_to_end("fused", drive.poses_map, run.pose_fused))
+    return out

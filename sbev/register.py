@@ -2,12 +2,14 @@
 usual view, in the node's frame) and keep the pose where their classes agree most.
 
 Beyond the paper: its regressor learns the pose from the embedding; here the raster itself is
-aligned, coarse to fine. At each candidate heading the query is turned about the vehicle, and
-every translation is scored at once by an FFT cross-correlation summed over class groups:
+aligned, coarse to fine. At each candidate heading the query is turned about the vehicle and
+every translation is scored by
 
     score(t) = (1 + w) * [cells whose classes agree] - w * [cells occupied in both]
 
-so a shift that lays road on building loses what one that lays road on road wins. The position
+so a shift that lays road on building loses what one that lays road on road wins: the coarse
+pass scores all shifts at once by a DFT cross-correlation summed over class groups (cells twice
+as large), the fine pass counts the few shifts around its optimum cell by cell. The position
 along x is then searched again, near that optimum, with dashes and posts alone (``along_classes``).
 numpy and OpenCV, no training; thread-safe (references are cached under a lock).
 """
@@ -29,7 +31,7 @@ from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_compose, se2_relative, se2_weighted_mean
 
 # class id -> group (0 = not scored). Classes a segmenter confuses in bad weather share a group;
-# few groups keep the FFTs few. Lane markings have their own: they are the long thin lines that fix
+# few groups keep the DFTs few. Lane markings have their own: they are the long thin lines that fix
 # heading and lateral offset, and merged with road they counted for nothing (registered from the
 # truth, KITTI 00 night: heading MAE 0.67 deg merged, 0.37 apart).
 _GROUPS_BY_NAME = {

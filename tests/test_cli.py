@@ -114,6 +114,34 @@ def test_bench_sim_writes_one_key_per_rig_and_resolution(tmp_path):
     assert result["car_half_fps"] > result["car_full_fps"]
 
 
+def test_bench_localize_times_each_step_with_the_accuracy_it_bought(tiny_bundle, tiny_drive, tmp_path):
+    from sbev.datasets import open_drive
+
+    frames = len(open_drive(tiny_drive))
+    for coarse in ("each", "nearest"):  # the second run reuses the S-BEVs cached by the first
+        out = tmp_path / f"{coarse}.json"
+        r = sbev(
+            "bench",
+            "localize",
+            "--map",
+            tiny_bundle,
+            "--drive",
+            tiny_drive,
+            "--json",
+            out,
+            "--cache",
+            tmp_path / "c",
+            "--keyframe-coarse",
+            coarse,
+        )
+        got = json.loads(out.read_text())
+        assert got["keyframe_coarse"] == coarse and got["frames"] == frames and "node accuracy" in r.stdout
+        assert got["ms_per_frame"]["frames"] == frames and got["ms_per_frame"]["p50"] > 0
+        assert got["ms_direct"]["frames"] > frames // 2  # its own mapping drive: tracked once started
+        assert got["ms_direct"]["frames"] + got["ms_node_step"]["frames"] <= frames
+        assert got["node_accuracy"] > 0.8 and got["fused_mae_lat_m"] < 1.0
+
+
 def test_localize_refuses_an_unknown_fine_pose_before_any_work(tiny_bundle, tiny_drive, tmp_path):
     r = sbev("localize", tiny_bundle, tiny_drive, "--out", tmp_path / "t.tum", "--fine-pose", "nope", check=False)
     assert r.returncode == 1

@@ -109,6 +109,35 @@ def bench_bev_cmd(
     )
 
 
+@bench_app.command("localize")
+def bench_localize_cmd(
+    json_path: Annotated[Path, typer.Option("--json", help="where to write the figures")],
+    map_path: Annotated[Path, typer.Option("--map", help="bundle to localize against")],
+    drive: Annotated[Path, typer.Option(help="drive of the map's world (vKITTI2 or KITTI layout)")],
+    cache: Annotated[Path | None, typer.Option(help="S-BEV cache, shared with sbev eval")] = None,
+    keyframe_coarse: Annotated[
+        KeyframeCoarse,
+        typer.Option(help="registration's near step: heading search against each keyframe, or the nearest alone"),
+    ] = "each",
+) -> None:
+    """Server time of one session's S-BEV frames, by step (direct or node step), with the accuracy."""
+    from sbev.bench import bench_localize
+    from sbev.evaluation.cache import default_cache_dir
+    from sbev.io import atomic_write_json
+
+    result = bench_localize(map_path, drive, cache or default_cache_dir(), keyframe_coarse)
+    atomic_write_json(json_path, result)
+    acc = result.get("node_accuracy")
+    p50 = {k: "-" if result[k]["p50"] is None else f"{result[k]['p50']:.1f} ms" for k in ("ms_direct", "ms_node_step")}
+    typer.echo(
+        f"{result['ms_per_frame']['p50']:.1f} ms p50, {result['ms_per_frame']['mean']:.1f} mean over "
+        f"{result['frames']} frames; direct {result['ms_direct']['frames']} at {p50['ms_direct']} p50, node step "
+        f"{result['ms_node_step']['frames']} at {p50['ms_node_step']}"
+        + (f"; node accuracy {acc * 100:.2f} %" if acc is not None else "")
+        + f" -> {json_path}"
+    )
+
+
 @bench_app.command("service")
 def bench_service_cmd(
     json_path: Annotated[Path, typer.Option("--json", help="where to write the figures")],

@@ -24,6 +24,7 @@ class Replay:
     accepted: np.ndarray  # (N,) bool
     searched_nodes: np.ndarray  # (N,) int
     ms: np.ndarray  # (N,) server time of the step (encode, match, regress, filter)
+    direct: np.ndarray  # (N,) bool: the measurement was registered straight from the filter's prior
 
 
 def _external(external: tuple[np.ndarray, np.ndarray], i: int) -> Measurement | None:
@@ -60,6 +61,7 @@ def replay(
         np.zeros(n, bool),
         np.zeros(n, np.int64),
         np.zeros(n),
+        np.zeros(n, bool),
     )
     for i in range(n):
         xy, sigma = fixes.get(i, (None, None))
@@ -79,6 +81,7 @@ def replay(
         if r.measurement is not None:
             out.node[i] = r.measurement.node
             out.pose_raw[i] = r.measurement.pose_map
+            out.direct[i] = r.measurement.direct
         if filt.initialised:
             out.pose_fused[i] = r.pose_map
             out.covariance[i] = r.covariance
