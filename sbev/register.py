@@ -216,8 +216,8 @@ def _spectrum(plane: np.ndarray, pad: int) -> np.ndarray:
 
 class _Level:
     """One resolution: padded DFT size and the spectra of a reference. OpenCV's real DFT, a plane
-    at a time: about four times faster here than scipy's over a (P, P, G) stack, and empty query
-    planes are skipped."""
+    at a time (as fast as scipy's over a (P, P, G) stack at the coarse pass's size, three times
+    faster at full resolution); empty query planes are skipped."""
 
     def __init__(self, channels: np.ndarray, pad: int, weight: float):
         spectra = np.stack([_spectrum(c, pad) for c in channels])  # (G, P, P) packed
