@@ -119,14 +119,12 @@ def bench_localize(
     from sbev.evaluation.replay import replay
     from sbev.localizer import Localizer
     from sbev.provenance import software
-    from sbev.topo import TopoConfig, TopoMap
     from sbev.tracking import TrackConfig
 
     bundle = load_bundle(map_path)
     drive = open_drive(drive_path)
     loc = Localizer(bundle, keyframe_coarse=keyframe_coarse)
-    odometry = "ins" if drive.ins is not None and len(drive.ins.frame) == len(drive) else "auto"
-    rasters, camera_ms = bundle_sbevs(cache, drive_path, bundle, (), odometry, progress)
+    rasters, camera_ms = bundle_sbevs(cache, drive_path, bundle, (), drive.deployed_odometry(), progress)
     run = replay(loc, drive, TrackConfig(), rasters=rasters)
     measured = run.node >= 0
     out = {
@@ -144,8 +142,7 @@ def bench_localize(
         "software": software(),
     }
     if drive.poses_map is not None:
-        true_node = TopoMap(bundle.nodes_map, TopoConfig(**bundle.manifest.topo)).assign(drive.poses_map).node
-        out["node_accuracy"] = node_accuracy(run.node, true_node)
+        out["node_accuracy"] = node_accuracy(run.node, loc.topo.assign(drive.poses_map).node)
         out.update(end_to_end("raw", drive.poses_map, run.pose_raw))
         out.update(end_to_end("fused", drive.poses_map, run.pose_fused))
     return out

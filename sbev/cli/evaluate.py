@@ -55,9 +55,8 @@ def run_localize(
         segmenter = getattr(drive, "label_segmenter", lambda: None)()
         if segmenter is None:
             raise ConfigError(f"{bundle_path}: the map has no segmenter and the drive has no label images")
-    odometry = "ins" if drive.ins is not None and len(drive.ins.frame) == len(drive) else "auto"
     stereo = StereoConfig.model_validate(m.stereo)
-    rasters, _ = drive_sbev_array(drive, m.bev_spec, segmenter, "stereo", stereo, odometry)
+    rasters, _ = drive_sbev_array(drive, m.bev_spec, segmenter, "stereo", stereo, drive.deployed_odometry())
     run = replay(loc, drive, TrackConfig(vote_k=vote_k, gated=gated and use_filter, use_gnss=gnss), rasters=rasters)
     poses = run.pose_fused if use_filter else run.pose_raw
     keep = np.isfinite(poses).all(axis=1)

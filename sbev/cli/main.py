@@ -23,6 +23,10 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="S-BEV localization: maps, benchmarks, tools.",
 )
+KeyframeCoarseOption = Annotated[
+    KeyframeCoarse,
+    typer.Option(help="registration's near step: heading search against each keyframe, or the nearest alone"),
+]
 bench_app = typer.Typer(no_args_is_help=True, help="Measured benchmarks, written as JSON.")
 app.add_typer(bench_app, name="bench")
 map_app = typer.Typer(no_args_is_help=True, help="Build, inspect and check map bundles.")
@@ -115,10 +119,7 @@ def bench_localize_cmd(
     map_path: Annotated[Path, typer.Option("--map", help="bundle to localize against")],
     drive: Annotated[Path, typer.Option(help="drive of the map's world (vKITTI2 or KITTI layout)")],
     cache: Annotated[Path | None, typer.Option(help="S-BEV cache, shared with sbev eval")] = None,
-    keyframe_coarse: Annotated[
-        KeyframeCoarse,
-        typer.Option(help="registration's near step: heading search against each keyframe, or the nearest alone"),
-    ] = "each",
+    keyframe_coarse: KeyframeCoarseOption = "each",
 ) -> None:
     """Server time of one session's S-BEV frames, by step (direct or node step), with the accuracy."""
     from sbev.bench import bench_localize
@@ -309,10 +310,7 @@ def localize_cmd(
     fine_pose: Annotated[
         str | None, typer.Option(help="regressor or register (default: the map's own, see its manifest)")
     ] = None,
-    keyframe_coarse: Annotated[
-        KeyframeCoarse,
-        typer.Option(help="registration's near step: heading search against each keyframe, or the nearest alone"),
-    ] = "each",
+    keyframe_coarse: KeyframeCoarseOption = "each",
 ) -> None:
     """Localize every frame of a drive against a map and write the trajectory (TUM, for evo)."""
     from sbev.cli.evaluate import run_localize

@@ -87,6 +87,14 @@ class Drive(ABC):
         """Ground-truth S-BEV class ids of the left image, where the dataset has labels."""
         return None
 
+    def has_full_ins(self) -> bool:
+        """An ins.txt row for every frame: dead reckoning alone can compensate motion."""
+        return self.ins is not None and len(self.ins.frame) == len(self)
+
+    def deployed_odometry(self) -> str:
+        """The ``odometry_poses`` source a deployed vehicle has: ``ins`` where it covers every frame."""
+        return "ins" if self.has_full_ins() else "auto"
+
     def odometry_poses(self, source: str = "auto") -> np.ndarray:
         """Poses for motion compensation: ``auto`` takes ground truth where known, else INS dead
         reckoning; ``ins`` always dead-reckons (what a deployed vehicle has)."""
@@ -94,7 +102,7 @@ class Drive(ABC):
             raise DatasetError(f"unknown odometry source {source!r} (auto or ins)", self.root)
         if self.poses_map is not None and source == "auto":
             return self.poses_map
-        if self.ins is not None and len(self.ins.frame) == len(self):
+        if self.has_full_ins():
             return integrate_odometry(self.ins.timestamp_s, self.ins.speed_mps, self.ins.yaw_rate_radps)
         raise DatasetError("drive has neither poses nor a full ins.txt for motion compensation", self.root)
 
