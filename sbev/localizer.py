@@ -328,6 +328,7 @@ class Localizer:
         prior_sigmas: float = 3.0,
         direct: bool = False,
         timings_ms: dict[str, float] | None = None,
+        climb: bool = False,
     ) -> list[Measurement]:
         """Embeddings -> node (nearest row, or a k-NN vote over ``vote_k`` rows) -> pose. With
         registration, ``rasters`` (the S-BEVs the embeddings came from) are required, and the
@@ -337,9 +338,10 @@ class Localizer:
         heading, at most the map's window. ``direct`` (with a prior, on a map with keyframes):
         the prior is trusted to be near, so the node references are skipped and each S-BEV is
         registered straight against the keyframes near its prior (where none is near, the node
-        step runs as usual). ``embeddings`` None: the rasters are encoded here, and only those
-        the node step needs (a direct measurement neither encodes nor searches: no candidates,
-        distance NaN), their time in ``timings_ms["encode"]`` where given."""
+        step runs as usual); with ``climb`` too, the prior is trusted to lie within a few cells and
+        registration climbs from it instead of searching the window. ``embeddings`` None: the
+        rasters are encoded here, and only those the node step needs (a direct measurement neither
+        encodes nor searches: no candidates, distance NaN), their time in ``timings_ms["encode"]`` where given."""
         if embeddings is None and rasters is None:
             raise BevError("measure needs the embeddings or the S-BEV rasters")
         n = len(rasters) if embeddings is None else len(embeddings)
@@ -351,7 +353,7 @@ class Localizer:
         scores, spreads = np.full(n, np.nan), np.full(n, np.nan)
         if self.registrar is not None and direct and prior is not None and self.refiner is not None:
             windows = None if cov is None else prior_window(prior[:, 2], cov, prior_sigmas)
-            glob, scores, spreads = self.refiner.register(rasters, prior, windows)
+            glob, scores, spreads = self.refiner.register(rasters, prior, windows, climb)
             # an optimum at the window's edge says the prior is off: the node step decides instead
             scores[self.refiner.at_edge(prior, glob, windows)] = np.nan
         is_direct = np.isfinite(scores)

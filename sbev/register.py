@@ -283,6 +283,81 @@ def _counted_peak(
     )
 
 
+class _Lattice:
+    """A query's agreement with a reference at whole-cell shifts and headings ``theta0 + k * step``,
+    for the points (k, row shift, column shift) of the box ``lo``..``hi`` (inclusive), counted over
+    the query's occupied cells (as ``_counted_peak``) and kept: a climb asks for the same points
+    again. Both rasters hold group ids; ``reference`` lies inside a zero border of ``margin`` cells."""
+
+    def __init__(
+        self,
+        reference: np.ndarray,
+        margin: int,
+        query: np.ndarray,
+        spec: BevSpec,
+        weight: float,
+        theta0_rad: float,
+        step_rad: float,
+        lo: np.ndarray,
+        hi: np.ndarray,
+    ):
+        n = spec.size_px
+        border = int(np.abs(np.concatenate([lo[1:], hi[1:]])).max()) + 1  # the largest shift asked for
+        self._width = n + 2 * border
+        padded = np.zeros((self._width, self._width), np.uint8)
+        padded[border : border + n, border : border + n] = reference[margin : margin + n, margin : margin + n]
+        self._flat, self._border = padded.ravel(), border
+        self._query, self._spec, self._weight = query, spec, weight
+        self._theta0, self._step, self._lo = theta0_rad, step_rad, np.asarray(lo)
+        self._known = np.full(tuple(np.asarray(hi) - self._lo + 1), np.nan)
+        self._turned: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def scores(self, points: np.ndarray) -> np.ndarray:
+        """(K,) agreement at ``points`` (K, 3) of the box."""
+        at = tuple((np.asarray(points) - self._lo).T)
+        todo = np.isnan(self._known[at])
+        for k in np.unique(points[todo, 0]):
+            base, groups = self._turn(int(k))
+            rc = np.unique(points[todo & (points[:, 0] == k), 1:], axis=0)
+            seen = self._flat[base[None, :] + (rc[:, 0] * self._width + rc[:, 1])[:, None]]
+            agree = (seen == groups).view(np.uint8).sum(axis=1, dtype=np.int32)
+            both = (seen > 0).view(np.uint8).sum(axis=1, dtype=np.int32)
+            self._known[int(k) - self._lo[0], rc[:, 0] - self._lo[1], rc[:, 1] - self._lo[2]] = (
+                1.0 + self._weight
+            ) * agree - self._weight * both
+        return self._known[at]
+
+    def heading(self, k: float) -> float:
+        return self._theta0 + k * self._step
+
+    def _turn(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Flat indices (in the bordered reference) and groups of the query's occupied cells, turned."""
+        if k not in self._turned:
+            turned = _move(self._query, self._spec, self.heading(k))
+            rows, cols = np.nonzero(turned)
+            self._turned[k] = ((rows + self._border) * self._width + cols + self._border, turned[rows, cols])
+        return self._turned[k]
+
+
+def _keep_close(found: list[tuple[int, Registration]], share: float) -> list[tuple[int, Registration]]:
+    """Registrations whose agreement is at least ``share`` of the best's (the best alone where
+    that is not positive), best first."""
+    found = sorted(found, key=lambda f: -f[1].score)
+    top = found[0][1].score
+    return [f for f in found if f[1].score >= share * top] if top > 0 else found[:1]
+
+
+def _window(conf: RegisterConfig, half: tuple[float, ...] | None) -> tuple[float, float, float]:
+    """Half-window (x m, y m, heading deg) searched: ``half`` (x m, y m and optionally heading
+    rad) where given, never wider than the config's."""
+    hx, hy, h_deg = conf.search_x_m, conf.search_y_m, conf.search_deg
+    if half is not None:
+        hx, hy = min(half[0], hx), min(half[1], hy)
+        if len(half) > 2:
+            h_deg = min(float(np.rad2deg(half[2])), h_deg)
+    return hx, hy, h_deg
+
+
 def spread(profile: np.ndarray, step_m: float, temperature: float) -> float:
     """Standard deviation (m) of the shift, each of ``profile``'s shifts (``step_m`` apart)
     weighted exp((score - peak) / (temperature * |peak|)): near 0 for a sharp peak, 0.29 of
@@ -301,6 +376,10 @@ class Registrar:
     # for the spread along x: a shift whose agreement is this share of the peak's below it counts
     # e times less likely. Not in RegisterConfig: it changes no map, and a map's cache key is its config
     SPREAD_TEMPERATURE = 0.01
+    # cells a climb looks (and moves) at most, each way, at a step: with 1, KITTI 00 snow's node
+    # accuracy 99.24 -> 98.81 % (sbev bench localize), for no measurable time
+    CLIMB_REACH = 2
+    CLIMB_STEPS = 6  # moves a climb makes at most (each CLIMB_REACH cells and a fine heading step at most)
     ALONG_MIN_CELLS = 50  # fewer cells of along_classes than this: the search over all classes stands
 
     def __init__(
@@ -377,15 +456,26 @@ class Registrar:
         half_windows: list[tuple[float, ...]] | np.ndarray | None,
         share: float,
         first_heading_rel: np.ndarray | None = None,
+        climb: bool = False,
     ) -> list[tuple[int, Registration]]:
         """As ``register_best``, with the fine pass against every node whose coarse agreement is at
         least ``share`` of the best's (the best alone where that is not positive): [(index of the
         node, its registration)] of those whose refined agreement is too, best first.
         ``first_heading_rel`` (len(nodes),): the first node's heading in each node's frame (rad);
         the coarse pass then searches headings against the first node alone, and against the
-        others at its optimum's heading alone (for references seen from nearly one place)."""
+        others at its optimum's heading alone (for references seen from nearly one place).
+        ``climb``: no search of the window; against every node the fine pass climbs from the
+        guess (``_climb``; for guesses a few cells from the truth)."""
         q_groups = self._lut[query]
         windows = half_windows if half_windows is not None else [None] * len(nodes)
+        if climb:
+            if not self.conf.fine:
+                raise BevError("registration without the coarse pass needs the fine pass (RegisterConfig.fine)")
+            found = []
+            for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
+                guess = np.asarray(g, np.float64)
+                found.append((k, self._finish(query, int(n), guess, w, self._climb(q_groups, int(n), guess, w))))
+            return _keep_close(found, share)
         coarse = []
         for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
             g = np.asarray(g, np.float64)
@@ -396,32 +486,28 @@ class Registrar:
         scores = np.array([c[0] for c in coarse])
         best = int(np.argmax(scores))
         close = np.nonzero(scores >= share * scores[best])[0] if scores[best] > 0 else [best]
-        found = [
-            (
-                int(i),
-                self._refine(
-                    query, q_groups, int(nodes[i]), np.asarray(guesses_rel[i], np.float64), windows[i], coarse[i]
-                ),
+        found = []
+        for i in close:
+            score, r, col, theta, spread_x_m = coarse[i]
+            if self.conf.fine:
+                score, r, col, theta = self._fine(q_groups, int(nodes[i]), r, col, theta)
+            guess = np.asarray(guesses_rel[i], np.float64)
+            found.append(
+                (int(i), self._finish(query, int(nodes[i]), guess, windows[i], (score, r, col, theta, spread_x_m)))
             )
-            for i in close
-        ]
-        found.sort(key=lambda f: -f[1].score)
-        top = found[0][1].score
-        return [f for f in found if f[1].score >= share * top] if top > 0 else found[:1]
+        return _keep_close(found, share)
 
-    def _refine(
+    def _finish(
         self,
         query: np.ndarray,
-        q_groups: np.ndarray,
         node: int,
         guess: np.ndarray,
         half: tuple[float, ...] | None,
-        coarse: tuple[float, float, float, float, float],
+        optimum: tuple[float, float, float, float, float],
     ) -> Registration:
-        """A coarse optimum through the fine pass and the along pass."""
-        score, r, col, theta, spread_x_m = coarse
-        if self.conf.fine:
-            score, r, col, theta = self._fine(q_groups, node, r, col, theta)
+        """An optimum (score, row and column shift in full cells, heading, spread along x in m)
+        through the along pass, as a registration."""
+        score, r, col, theta, spread_x_m = optimum
         # the spread along x stays that of all classes: the along profile's made the highway's
         # other lane over-confident in a replay (the issue note)
         if self._along_lut is not None:
@@ -440,11 +526,7 @@ class Registrar:
         m, f = spec.m_per_px, c.coarse_factor
         level = self._levels(node)[0]
         pre = (int(round(-guess[0] / (m * f))), int(round(-guess[1] / (m * f))))
-        hx, hy, h_deg = c.search_x_m, c.search_y_m, c.search_deg
-        if half is not None:
-            hx, hy = min(half[0], hx), min(half[1], hy)
-            if len(half) > 2:
-                h_deg = min(float(np.rad2deg(half[2])), h_deg)
+        hx, hy, h_deg = _window(c, half)
         half_r = min(int(np.ceil(hx / (m * f))), self._reach_c - 1)
         half_c = min(int(np.ceil(hy / (m * f))), self._reach_c - 1)
         rows, cols = np.arange(-half_r, half_r + 1), np.arange(-half_c, half_c + 1)
@@ -482,6 +564,47 @@ class Registrar:
             theta += _vertex(*scores) * np.deg2rad(step)
         return score, r, col, theta
 
+    def _climb(
+        self, q_groups: np.ndarray, node: int, guess: np.ndarray, half: tuple[float, ...] | None
+    ) -> tuple[float, float, float, float, float]:
+        """As ``_coarse`` then ``_fine``, without searching the window: from ``guess``, on to the best
+        of the whole-cell shifts within FINE_WINDOW and the fine heading steps either side until none
+        is better (inside the window around the guess), refined by a parabola per axis. Local: for a
+        guess a few cells from the truth (a confident tracker's prediction)."""
+        c, m = self.conf, self.spec.m_per_px
+        hx, hy, h_deg = _window(c, half)
+        start = np.array([-guess[0] / m, -guess[1] / m])  # translation t shows as a shift of -t / m_per_px
+        reach = np.array([hx / m, hy / m])
+        steps = int(np.floor(h_deg / c.fine_step_deg + 1e-9))  # heading steps either side
+        at = np.array([0, *np.round(start).astype(int)])
+        lo = np.minimum(np.array([-steps, *np.ceil(start - reach).astype(int)]), at)  # a window under half a cell:
+        hi = np.maximum(np.array([steps, *np.floor(start + reach).astype(int)]), at)  # the guess's cell alone
+        step_rad = float(np.deg2rad(c.fine_step_deg))
+        reference = self._levels(node)[1]
+        lattice = _Lattice(
+            reference, self.FINE_WINDOW + 1, q_groups, self.spec, c.mismatch_weight, guess[2], step_rad, lo, hi
+        )
+        w = self.CLIMB_REACH
+        shifts = np.array([0, *[d for j in range(1, w + 1) for d in (-j, j)]])  # centre first
+        around = np.stack(np.meshgrid(np.array([0, -1, 1]), shifts, shifts, indexing="ij"), axis=-1).reshape(-1, 3)
+        for _ in range(self.CLIMB_STEPS):
+            near = np.clip(at + around, lo, hi)
+            best = near[int(np.argmax(lattice.scores(near)))]  # the centre on a tie
+            if (best == at).all():
+                break
+            at = best
+        score = float(lattice.scores(at[None])[0])
+        unit = np.array([-1, 0, 1])[:, None] * np.eye(3, dtype=int)[:, None, :]  # (axis, 3, 3): neighbours per axis
+        dk, dr, dc = (
+            _vertex(*lattice.scores(at + unit[axis])) if lo[axis] < at[axis] < hi[axis] else 0.0 for axis in range(3)
+        )
+        theta = lattice.heading(at[0] + dk)
+        # the spread along x is the coarse pass's at that heading: counted at full resolution, its
+        # peak is sharper, and the filter trusted the climb too much (highway other lane in fog,
+        # fused longitudinal MAE 0.16 -> 0.33 m)
+        spread_x_m = self._coarse(q_groups, node, np.array([*guess[:2], theta]), (hx, hy, 0.0))[4]
+        return score, at[1] + dr, at[2] + dc, theta, spread_x_m
+
     def _along(
         self,
         query: np.ndarray,
@@ -501,7 +624,6 @@ class Registrar:
         if len(rows_q) < self.ALONG_MIN_CELLS:
             return r
         groups_q = turned[rows_q, cols_q]
-        ref = self._along_lut[self._references[node]]
         m, n, w = self.spec.m_per_px, self.spec.size_px, self.conf.mismatch_weight
         hx = self.conf.search_x_m if half is None else min(half[0], self.conf.search_x_m)
         centre = -guess[0] / m  # translation t shows as a shift of -t / m_per_px
@@ -514,9 +636,11 @@ class Registrar:
         keep = (cols_q >= 0) & (cols_q < n)  # cells shifted off the raster's sides see nothing
         rows_q, cols_q, groups_q = rows_q[keep], cols_q[keep], groups_q[keep]
         reach = int(max(abs(shifts[0]), abs(shifts[-1])))
-        ref = np.pad(ref, ((reach, reach), (0, 0)))  # nor do those shifted off its ends
+        ref = np.zeros((n + 2 * reach, n), np.uint8)  # nor do those shifted off its ends (np.pad is slower)
+        ref[reach : reach + n] = self._along_lut[self._references[node]]
         seen = ref.ravel()[(rows_q[None, :] + shifts[:, None] + reach) * n + cols_q[None, :]]  # (shifts, cells)
-        profile = (1.0 + w) * (seen == groups_q).sum(axis=1) - w * (seen > 0).sum(axis=1)
+        agree = (seen == groups_q).view(np.uint8).sum(axis=1, dtype=np.int32)  # a bool sum is several times slower
+        profile = (1.0 + w) * agree - w * (seen > 0).view(np.uint8).sum(axis=1, dtype=np.int32)
         k = int(np.argmax(profile))
         if profile[k] <= 0:  # nothing of them agrees anywhere in the window
             return r
@@ -566,12 +690,18 @@ class KeyframeRefiner:
         return ok[np.argsort(dist[ok])[: c.candidates]]
 
     def register(
-        self, rasters: np.ndarray, poses_map: np.ndarray, half_windows: np.ndarray | None = None
+        self,
+        rasters: np.ndarray,
+        poses_map: np.ndarray,
+        half_windows: np.ndarray | None = None,
+        climb: bool = False,
     ) -> KeyframeFit:
         """Each raster registered against the keyframes nearest its guess in ``poses_map`` (N, 3),
         within ``half_windows`` (N, 3: x m, y m, heading rad; never wider than the config's) where
         given; NaN where no keyframe is near. The pose is the agreement-weighted mean of those
-        within ``fuse_share`` of the best (see ``KeyframeConfig``); score and spread are the best's."""
+        within ``fuse_share`` of the best (see ``KeyframeConfig``); score and spread are the best's.
+        ``climb``: the guesses are within a few cells of the truth (a confident tracker's), and the
+        registration climbs from them instead of searching the window (``Registrar.register_close``)."""
         out = np.full((len(rasters), 3), np.nan)
         scores, spreads = np.full(len(rasters), np.nan), np.full(len(rasters), np.nan)
         wins = self._windows(half_windows, len(rasters))
@@ -580,14 +710,9 @@ class KeyframeRefiner:
             ids = self.near(pose)
             if len(ids):
                 kf = self.poses_map[ids]
-                close = self._registrar.register_close(
-                    raster,
-                    ids,
-                    se2_relative(kf, pose[None]),
-                    [wins[i]] * len(ids),
-                    share,
-                    angle_diff(kf[0, 2], kf[:, 2]) if self.coarse == "nearest" else None,
-                )
+                rel, win = se2_relative(kf, pose[None]), [wins[i]] * len(ids)
+                first = angle_diff(kf[0, 2], kf[:, 2]) if self.coarse == "nearest" and not climb else None
+                close = self._registrar.register_close(raster, ids, rel, win, share, first, climb)
                 found = np.array([se2_compose(kf[j], r.pose_rel) for j, r in close])
                 # more than one only where all agree positively (register_close): weights > 0
                 agree = [r.score for _, r in close] if len(close) > 1 else [1.0]

@@ -70,6 +70,19 @@ class TrackConfig(BaseModel):
     # above 1 deg between them, and most went through the node step, which slid metres along the
     # highway's look-alike stretches (replays of the highway same-run: 17 of 89 direct with 1, 84 with 2)
     direct_max_sigma_deg: float = Field(2.0, ge=0.0)
+    # Searching the whole window cost most of a tracked frame, and from a good prediction it finds
+    # what a climb from it finds, or a look-alike a metre off: `sbev bench localize` on every test
+    # of both suites, 10-15 ms a frame instead of 17-20, raw longitudinal MAE lower in all 11
+    # (KITTI 00 sunset 0.140 -> 0.124 m, its node accuracy 98.95 -> 99.37 %)
+    climb_max_sigma_m: float = Field(
+        0.6,
+        ge=0.0,
+        description="while the direct step runs and the filter's position sigma is below this (and its heading "
+        "sigma below climb_max_sigma_deg), registration climbs from the prediction instead of searching the "
+        "window around it (0: always search). Steady tracking holds 0.25-0.4 m; the first frames and those "
+        "after the filter was lost are searched",
+    )
+    climb_max_sigma_deg: float = Field(1.0, ge=0.0)
     min_sigma_direct: tuple[float, float, float] = Field(
         (0.5, 0.3, 2.0),
         description="as min_sigma, for measurements registered straight from a confident prior: their "
@@ -234,6 +247,7 @@ def _measure_sbev(
         and (filt.rejected_in_row == 0 or filt.last_rejected_source != SOURCE_DIRECT)
         and confident(filt, conf.direct_max_sigma_m, conf.direct_max_sigma_deg),
         timings,
+        confident(filt, conf.climb_max_sigma_m, conf.climb_max_sigma_deg),
     )[0]
     timings["match_regress"] = (time.perf_counter() - t) * 1e3 - timings["encode"]
     return meas, len(localizer.nodes_map) if allowed is None else len(allowed)

@@ -1,3 +1,6 @@
+from collections.abc import Callable
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -144,8 +147,6 @@ def test_the_measurement_covariance_floor_raises_small_sigmas_and_keeps_correlat
 
 
 def test_a_direct_measurement_counts_as_much_as_its_registration_spread_says():
-    from types import SimpleNamespace
-
     from sbev.localizer import Measurement
     from sbev.tracking import TrackConfig, track_step
 
@@ -165,8 +166,6 @@ def test_a_direct_measurement_counts_as_much_as_its_registration_spread_says():
 
 
 def test_a_registration_that_agreed_nowhere_is_reported_not_fused():
-    from types import SimpleNamespace
-
     from sbev.localizer import Measurement
     from sbev.tracking import TrackConfig, track_step
 
@@ -181,20 +180,9 @@ def test_a_registration_that_agreed_nowhere_is_reported_not_fused():
         assert r.measurement is not None and f.initialised == started  # reported either way
 
 
-def test_a_refused_node_step_leaves_the_next_frame_direct_a_refused_direct_one_does_not():
-    from types import SimpleNamespace
-
-    from sbev.localizer import Measurement
-    from sbev.tracking import TrackConfig, track_step
-
-    asked = []
-    far = np.array([0.0, 30.0, 0.0])  # 30 m aside: every measurement here is gated out
-
-    def measure(_emb, _k, _allowed, _rasters, _prior, _cov, _sigmas, direct, _timings):
-        asked.append(direct)
-        return [Measurement(0, far, far, 1.0, (), 1.0, direct, 0.5 if direct else float("nan"))]
-
-    localizer = SimpleNamespace(
+def two_node_localizer(measure: Callable[..., list]) -> SimpleNamespace:
+    """What ``track_step`` asks of a localizer, over two nodes 20 m apart, measuring by ``measure``."""
+    return SimpleNamespace(
         covariance_vehicle=np.diag([1.0, 0.1**2, np.deg2rad(0.5) ** 2]),
         nodes_map=np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]]),
         reach_m=10.0,
@@ -203,6 +191,20 @@ def test_a_refused_node_step_leaves_the_next_frame_direct_a_refused_direct_one_d
         has_content=lambda raster: True,
         measure=measure,
     )
+
+
+def test_a_refused_node_step_leaves_the_next_frame_direct_a_refused_direct_one_does_not():
+    from sbev.localizer import Measurement
+    from sbev.tracking import TrackConfig, track_step
+
+    asked = []
+    far = np.array([0.0, 30.0, 0.0])  # 30 m aside: every measurement here is gated out
+
+    def measure(_emb, _k, _allowed, _rasters, _prior, _cov, _sigmas, direct, _timings, _climb):
+        asked.append(direct)
+        return [Measurement(0, far, far, 1.0, (), 1.0, direct, 0.5 if direct else float("nan"))]
+
+    localizer = two_node_localizer(measure)
     raster = np.ones((4, 4), np.uint8)
     f = LocalizationFilter(FilterConfig(consensus_m=0.0, reanchor_after=0))
     f.initialise(np.zeros(3), 1.5, np.deg2rad(0.5))  # a prior of 1.5 m: wider than the node step's own error
@@ -217,6 +219,31 @@ def test_a_refused_node_step_leaves_the_next_frame_direct_a_refused_direct_one_d
     assert g.last_rejected_source == "direct"  # a session's next frame, on another worker, knows it too
     track_step(localizer, f, TrackConfig(direct_max_sigma_m=1.0), 0.3, 0.0, 0.0, raster=raster)
     assert not asked[-1]  # a prior wider than the limit: the node step
+
+
+def test_a_confident_filter_climbs_from_its_prediction_a_looser_one_searches_around_it():
+    from sbev.localizer import Measurement
+    from sbev.tracking import TrackConfig, track_step
+
+    asked = []
+
+    def measure(_emb, _k, _allowed, _rasters, prior, _cov, _sigmas, direct, _timings, climb):
+        asked.append((direct, climb))
+        return [Measurement(0, prior[0], prior[0], 1.0, (), 1.0, direct, 0.1)]
+
+    localizer = two_node_localizer(measure)
+    raster = np.ones((4, 4), np.uint8)
+
+    def step(sigma_m: float, sigma_deg: float, conf: TrackConfig = TrackConfig()) -> tuple[bool, bool]:
+        f = LocalizationFilter()
+        f.initialise(np.zeros(3), sigma_m, np.deg2rad(sigma_deg))
+        track_step(localizer, f, conf, 0.0, 0.0, 0.0, raster=raster)
+        return asked[-1]
+
+    assert step(0.3, 0.3) == (True, True)
+    assert step(1.5, 0.3) == (True, False)  # direct, but searched: the prediction may be metres off
+    assert step(0.3, 1.5) == (True, False)
+    assert step(0.3, 0.3, TrackConfig(climb_max_sigma_m=0.0)) == (True, False)
 
 
 def test_a_lost_filter_retries_the_whole_map_periodically_and_its_gate_in_between():

@@ -10,7 +10,7 @@ from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_compose
 from sbev.labels import SBEV_CLASSES
 from sbev.localizer import prior_window
-from sbev.register import KeyframeConfig, KeyframeRefiner, RegisterConfig, Registrar, spread
+from sbev.register import KeyframeConfig, KeyframeRefiner, RegisterConfig, Registrar, Registration, spread
 
 SPEC = BevSpec(size_px=128, m_per_px=0.25)
 NAMES = SBEV_CLASSES.names
@@ -193,8 +193,8 @@ def test_a_narrow_window_keeps_an_ambiguous_street_to_the_plausible_shift():
     assert np.abs(out.pose_rel[:2] - rel[:2]).max() < 0.3
 
 
-@pytest.mark.parametrize("coarse", ["each", "nearest"])
-def test_keyframe_refinement_recovers_the_pose_from_a_metre_off(coarse):
+@pytest.mark.parametrize("coarse, climb", [("each", False), ("nearest", False), ("each", True)])
+def test_keyframe_refinement_recovers_the_pose_from_a_metre_off(coarse, climb):
     ref = street(8)
     # two keyframes: the street seen from (0, 0, 0) and from 2 m further on, both in the map frame
     poses = np.array([[10.0, 5.0, 0.3], [10.0 + 2 * np.cos(0.3), 5.0 + 2 * np.sin(0.3), 0.3]])
@@ -205,7 +205,7 @@ def test_keyframe_refinement_recovers_the_pose_from_a_metre_off(coarse):
     query = seen_from(ref, truth_rel)
     start = se2_compose(truth, np.array([0.9, -0.5, np.deg2rad(-0.7)]))
     assert list(refiner.near(start)) == [1, 0]  # nearest first
-    got = refiner.refine(query[None], start[None])[0]
+    got = refiner.register(query[None], start[None], climb=climb).poses_map[0]
     assert np.hypot(*(got[:2] - truth[:2])) < 0.3 and abs(np.rad2deg(angle_diff(got[2], truth[2]))) < 0.5
 
 
@@ -282,15 +282,16 @@ def test_the_near_step_averages_keyframes_that_agree_alike_so_their_own_errors_c
     query = seen_from(ref, truth)
     start = truth + np.array([0.3, 0.2, 0.0])
 
-    def along_error(share: float, coarse: str = "each") -> float:
+    def along_error(share: float, coarse: str = "each", climb: bool = False) -> float:
         refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig(fuse_share=share), coarse=coarse)
-        fit = refiner.register(query[None], start[None])
+        fit = refiner.register(query[None], start[None], climb=climb)
         assert np.isfinite(fit.scores[0])
         return abs(float(fit.poses_map[0, 0] - truth[0]))
 
     assert along_error(1.0) > 0.35  # the better one alone carries its keyframe's error
     assert along_error(0.8) < 0.15
     assert along_error(0.8, "nearest") < 0.15  # the others searched at the nearest's heading still average
+    assert along_error(0.8, climb=True) < 0.15
 
 
 def test_the_nearest_coarse_searches_headings_against_the_nearest_keyframe_alone(monkeypatch):
@@ -314,6 +315,46 @@ def test_the_nearest_coarse_searches_headings_against_the_nearest_keyframe_alone
         if coarse == "nearest":  # keyframe 0 is searched at the heading found against keyframe 1, in its own frame
             assert np.rad2deg(seen[1][2]) == pytest.approx(0.6, abs=0.5)
         assert np.hypot(*(fit.poses_map[0, :2] - [1.6, 0.1])) < 0.3
+
+
+def test_the_climb_searches_no_headings_coarsely_and_follows_the_agreement_from_a_guess_cells_off(monkeypatch):
+    ref = street(14)
+    reg = Registrar(ref[None], SPEC, NAMES, RegisterConfig(search_x_m=1.5, search_y_m=1.0, search_deg=1.5))
+    coarse_windows = []
+    real = reg._coarse
+    monkeypatch.setattr(reg, "_coarse", lambda q, n, g, half: coarse_windows.append(half) or real(q, n, g, half))
+    truth = np.array([0.4, -0.2, np.deg2rad(0.4)])
+    query = seen_from(ref, truth)
+    guess = truth + np.array([-1.2, 0.9, np.deg2rad(-0.3)])  # 4.8 and 3.6 cells: several moves
+
+    def climbed(guess: np.ndarray) -> Registration:
+        [(i, got)] = reg.register_close(query, [0], [guess], None, 0.8, climb=True)
+        assert i == 0 and got.score > 0
+        return got
+
+    got = climbed(guess)
+    # the coarse pass runs at the climbed heading alone, for the spread along x
+    assert len(coarse_windows) == 1 and coarse_windows[0][2] == 0.0
+    assert np.abs(got.pose_rel[:2] - truth[:2]).max() < 0.2 and abs(np.rad2deg(got.pose_rel[2] - truth[2])) < 0.4
+    monkeypatch.setattr(reg, "CLIMB_STEPS", 1)  # one move reaches CLIMB_REACH cells at most
+    # (across: the along pass moves x on)
+    assert abs(climbed(guess).pose_rel[1] - guess[1]) <= (Registrar.CLIMB_REACH + 0.5) * SPEC.m_per_px
+    monkeypatch.undo()
+    # it stays inside its window: from a guess 3 m off (twice the window) it stops at the window's edge
+    far = climbed(truth + np.array([-3.0, 0.0, 0.0]))
+    assert far.pose_rel[0] <= truth[0] - 3.0 + 1.5 + 0.5 * SPEC.m_per_px
+    # its spread along x is as the coarse pass's: wide where nothing along the road pins the position
+    ids = {n: i for i, n in enumerate(NAMES)}
+    plain = np.full((SPEC.size_px, SPEC.size_px), ids["road"], np.uint8)
+    plain[:, 40:41] = plain[:, 86:87] = ids["lane_marking"]
+    on_plain = Registrar(plain[None], SPEC, NAMES, reg.conf).register_close(
+        seen_from(plain, truth), [0], [truth], None, 1, climb=True
+    )
+    assert on_plain[0][1].spread_x_m > 1.5 * got.spread_x_m
+    with pytest.raises(BevError, match="fine pass"):
+        Registrar(ref[None], SPEC, NAMES, RegisterConfig(fine=False)).register_close(
+            query, [0], [truth], None, 1, climb=True
+        )
 
 
 def test_register_close_refines_every_near_agreement_best_first():
