@@ -16,6 +16,7 @@ numpy and OpenCV, no training; thread-safe (references are cached under a lock).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import threading
 from collections import OrderedDict
@@ -465,17 +466,29 @@ class Registrar:
         the coarse pass then searches headings against the first node alone, and against the
         others at its optimum's heading alone (for references seen from nearly one place).
         ``climb``: no search of the window; against every node the fine pass climbs from the
-        guess (``_climb``; for guesses a few cells from the truth)."""
+        guess (``_climb``; for guesses a few cells from the truth); the spread along x is the best's
+        alone (NaN for the others)."""
         q_groups = self._lut[query]
         windows = half_windows if half_windows is not None else [None] * len(nodes)
         if climb:
             if not self.conf.fine:
                 raise BevError("registration without the coarse pass needs the fine pass (RegisterConfig.fine)")
-            found = []
+            found, headings = [], []
             for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
                 guess = np.asarray(g, np.float64)
-                found.append((k, self._finish(query, int(n), guess, w, self._climb(q_groups, int(n), guess, w))))
-            return _keep_close(found, share)
+                score, r, col, theta = self._climb(q_groups, int(n), guess, w)
+                headings.append(theta)
+                found.append((k, self._finish(query, int(n), guess, w, (score, r, col, theta, float("nan")))))
+            kept = _keep_close(found, share)
+            # the spread along x is the coarse pass's at the climbed heading (counted at full
+            # resolution its peak is sharper, and the filter trusted the climb too much: highway
+            # other lane in fog, fused longitudinal MAE 0.16 -> 0.33 m); the best's alone is used
+            i = kept[0][0]
+            guess, w = np.asarray(guesses_rel[i], np.float64), _window(self.conf, windows[i])
+            spread_x_m = self._coarse(q_groups, int(nodes[i]), np.array([*guess[:2], headings[i]]), (w[0], w[1], 0.0))[
+                4
+            ]
+            return [(i, dataclasses.replace(kept[0][1], spread_x_m=spread_x_m)), *kept[1:]]
         coarse = []
         for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
             g = np.asarray(g, np.float64)
@@ -566,7 +579,7 @@ class Registrar:
 
     def _climb(
         self, q_groups: np.ndarray, node: int, guess: np.ndarray, half: tuple[float, ...] | None
-    ) -> tuple[float, float, float, float, float]:
+    ) -> tuple[float, float, float, float]:
         """As ``_coarse`` then ``_fine``, without searching the window: from ``guess``, on to the best
         of the whole-cell shifts within FINE_WINDOW and the fine heading steps either side until none
         is better (inside the window around the guess), refined by a parabola per axis. Local: for a
@@ -598,12 +611,7 @@ class Registrar:
         dk, dr, dc = (
             _vertex(*lattice.scores(at + unit[axis])) if lo[axis] < at[axis] < hi[axis] else 0.0 for axis in range(3)
         )
-        theta = lattice.heading(at[0] + dk)
-        # the spread along x is the coarse pass's at that heading: counted at full resolution, its
-        # peak is sharper, and the filter trusted the climb too much (highway other lane in fog,
-        # fused longitudinal MAE 0.16 -> 0.33 m)
-        spread_x_m = self._coarse(q_groups, node, np.array([*guess[:2], theta]), (hx, hy, 0.0))[4]
-        return score, at[1] + dr, at[2] + dc, theta, spread_x_m
+        return score, at[1] + dr, at[2] + dc, lattice.heading(at[0] + dk)
 
     def _along(
         self,
