@@ -72,7 +72,7 @@ class TrackConfig(BaseModel):
     direct_max_sigma_deg: float = Field(2.0, ge=0.0)
     # Searching the whole window cost most of a tracked frame, and from a good prediction it finds
     # what a climb from it finds, or a look-alike a metre off: `sbev bench localize` on every test
-    # of both suites, 10-15 ms a frame instead of 17-20, raw longitudinal MAE lower in all 11
+    # of both suites, 10-14 ms a frame instead of 16-19, raw longitudinal MAE lower in all 11
     # (KITTI 00 sunset 0.140 -> 0.124 m, its node accuracy 98.95 -> 99.37 %)
     climb_max_sigma_m: float = Field(
         0.6,
