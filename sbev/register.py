@@ -471,24 +471,7 @@ class Registrar:
         q_groups = self._lut[query]
         windows = half_windows if half_windows is not None else [None] * len(nodes)
         if climb:
-            if not self.conf.fine:
-                raise BevError("registration without the coarse pass needs the fine pass (RegisterConfig.fine)")
-            found, headings = [], []
-            for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
-                guess = np.asarray(g, np.float64)
-                score, r, col, theta = self._climb(q_groups, int(n), guess, w)
-                headings.append(theta)
-                found.append((k, self._finish(query, int(n), guess, w, (score, r, col, theta, float("nan")))))
-            kept = _keep_close(found, share)
-            # the spread along x is the coarse pass's at the climbed heading (counted at full
-            # resolution its peak is sharper, and the filter trusted the climb too much: highway
-            # other lane in fog, fused longitudinal MAE 0.16 -> 0.33 m); the best's alone is used
-            i = kept[0][0]
-            guess, w = np.asarray(guesses_rel[i], np.float64), _window(self.conf, windows[i])
-            spread_x_m = self._coarse(q_groups, int(nodes[i]), np.array([*guess[:2], headings[i]]), (w[0], w[1], 0.0))[
-                4
-            ]
-            return [(i, dataclasses.replace(kept[0][1], spread_x_m=spread_x_m)), *kept[1:]]
+            return self._climbed(query, q_groups, nodes, guesses_rel, windows, share)
         coarse = []
         for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
             g = np.asarray(g, np.float64)
@@ -509,6 +492,34 @@ class Registrar:
                 (int(i), self._finish(query, int(nodes[i]), guess, windows[i], (score, r, col, theta, spread_x_m)))
             )
         return _keep_close(found, share)
+
+    def _climbed(
+        self,
+        query: np.ndarray,
+        q_groups: np.ndarray,
+        nodes: list[int] | np.ndarray,
+        guesses_rel: list[np.ndarray] | np.ndarray,
+        windows: list[tuple[float, ...] | None] | np.ndarray,
+        share: float,
+    ) -> list[tuple[int, Registration]]:
+        """``register_close`` with ``climb``."""
+        if not self.conf.fine:
+            raise BevError("registration without the coarse pass needs the fine pass (RegisterConfig.fine)")
+        found, headings = [], []
+        for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
+            guess = np.asarray(g, np.float64)
+            score, r, col, theta = self._climb(q_groups, int(n), guess, w)
+            headings.append(theta)
+            found.append((k, self._finish(query, int(n), guess, w, (score, r, col, theta, float("nan")))))
+        kept = _keep_close(found, share)
+        # the spread along x is the coarse pass's at the climbed heading (counted at full resolution
+        # its peak is sharper, and the filter trusted the climb too much: highway other lane in fog,
+        # fused longitudinal MAE 0.16 -> 0.33 m); the near step uses the best's alone
+        i = kept[0][0]
+        hx, hy, _ = _window(self.conf, windows[i])
+        guess = np.array([*np.asarray(guesses_rel[i], np.float64)[:2], headings[i]])
+        spread_x_m = self._coarse(q_groups, int(nodes[i]), guess, (hx, hy, 0.0))[4]
+        return [(i, dataclasses.replace(kept[0][1], spread_x_m=spread_x_m)), *kept[1:]]
 
     def _finish(
         self,
@@ -580,10 +591,11 @@ class Registrar:
     def _climb(
         self, q_groups: np.ndarray, node: int, guess: np.ndarray, half: tuple[float, ...] | None
     ) -> tuple[float, float, float, float]:
-        """As ``_coarse`` then ``_fine``, without searching the window: from ``guess``, on to the best
-        of the whole-cell shifts within FINE_WINDOW and the fine heading steps either side until none
-        is better (inside the window around the guess), refined by a parabola per axis. Local: for a
-        guess a few cells from the truth (a confident tracker's prediction)."""
+        """As ``_coarse`` then ``_fine`` (score, row and column shift in full cells, heading), without
+        searching the window: from ``guess``, on to the best of the whole-cell shifts within
+        CLIMB_REACH and the fine heading steps either side until none is better (inside the window
+        around the guess), refined by a parabola per axis. Local: for a guess a few cells from the
+        truth (a confident tracker's prediction)."""
         c, m = self.conf, self.spec.m_per_px
         hx, hy, h_deg = _window(c, half)
         start = np.array([-guess[0] / m, -guess[1] / m])  # translation t shows as a shift of -t / m_per_px
