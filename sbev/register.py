@@ -248,6 +248,17 @@ def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float,
     return float(window[i, j]), r + dr, c + dc, window.max(axis=1)
 
 
+def _counted(
+    flat_reference: np.ndarray, cells: np.ndarray, groups: np.ndarray, offsets: np.ndarray, weight: float
+) -> np.ndarray:
+    """(K,) agreement of the query cells at flat indices ``cells`` (of group ``groups``) with the
+    flat reference, each of them moved by each of ``offsets`` (K,) flat indices: (1 + w) [groups
+    agree] - w [both occupied], counted cell by cell."""
+    seen = flat_reference[cells[None, :] + offsets[:, None]]  # (K, cells)
+    agree = (seen == groups).view(np.uint8).sum(axis=1, dtype=np.int32)  # a bool sum is several times slower
+    return (1.0 + weight) * agree - weight * (seen > 0).view(np.uint8).sum(axis=1, dtype=np.int32)
+
+
 def _counted_peak(
     reference: np.ndarray, margin: int, query: np.ndarray, weight: float, window: int
 ) -> tuple[float, float, float]:
@@ -263,9 +274,7 @@ def _counted_peak(
     flat = reference.ravel()
 
     def at(shifts: np.ndarray) -> np.ndarray:  # (K, 2) row, column shifts -> (K,) scores
-        seen = flat[base[None, :] + (shifts[:, 0] * width + shifts[:, 1])[:, None]]
-        agree = (seen == groups).view(np.uint8).sum(axis=1, dtype=np.int32)  # a bool sum is several times slower
-        return (1.0 + weight) * agree - weight * (seen > 0).view(np.uint8).sum(axis=1, dtype=np.int32)
+        return _counted(flat, base, groups, shifts[:, 0] * width + shifts[:, 1], weight)
 
     d = np.arange(-window, window + 1)
     grid = np.stack(np.meshgrid(d, d, indexing="ij"), axis=-1).reshape(-1, 2)
@@ -320,12 +329,9 @@ class _Lattice:
         for k in np.unique(points[todo, 0]):
             base, groups = self._turn(int(k))
             rc = np.unique(points[todo & (points[:, 0] == k), 1:], axis=0)
-            seen = self._flat[base[None, :] + (rc[:, 0] * self._width + rc[:, 1])[:, None]]
-            agree = (seen == groups).view(np.uint8).sum(axis=1, dtype=np.int32)
-            both = (seen > 0).view(np.uint8).sum(axis=1, dtype=np.int32)
-            self._known[int(k) - self._lo[0], rc[:, 0] - self._lo[1], rc[:, 1] - self._lo[2]] = (
-                1.0 + self._weight
-            ) * agree - self._weight * both
+            self._known[int(k) - self._lo[0], rc[:, 0] - self._lo[1], rc[:, 1] - self._lo[2]] = _counted(
+                self._flat, base, groups, rc[:, 0] * self._width + rc[:, 1], self._weight
+            )
         return self._known[at]
 
     def heading(self, k: float) -> float:
@@ -658,9 +664,7 @@ class Registrar:
         reach = int(max(abs(shifts[0]), abs(shifts[-1])))
         ref = np.zeros((n + 2 * reach, n), np.uint8)  # nor do those shifted off its ends (np.pad is slower)
         ref[reach : reach + n] = self._along_lut[self._references[node]]
-        seen = ref.ravel()[(rows_q[None, :] + shifts[:, None] + reach) * n + cols_q[None, :]]  # (shifts, cells)
-        agree = (seen == groups_q).view(np.uint8).sum(axis=1, dtype=np.int32)  # a bool sum is several times slower
-        profile = (1.0 + w) * agree - w * (seen > 0).view(np.uint8).sum(axis=1, dtype=np.int32)
+        profile = _counted(ref.ravel(), (rows_q + reach) * n + cols_q, groups_q, shifts * n, w)
         k = int(np.argmax(profile))
         if profile[k] <= 0:  # nothing of them agrees anywhere in the window
             return r
@@ -731,7 +735,7 @@ class KeyframeRefiner:
             if len(ids):
                 kf = self.poses_map[ids]
                 rel, win = se2_relative(kf, pose[None]), [wins[i]] * len(ids)
-                first = angle_diff(kf[0, 2], kf[:, 2]) if self.coarse == "nearest" and not climb else None
+                first = angle_diff(kf[0, 2], kf[:, 2]) if self.coarse == "nearest" else None  # unused by a climb
                 close = self._registrar.register_close(raster, ids, rel, win, share, first, climb)
                 found = np.array([se2_compose(kf[j], r.pose_rel) for j, r in close])
                 # more than one only where all agree positively (register_close): weights > 0
