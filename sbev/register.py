@@ -158,24 +158,18 @@ def pix_from_vehicle(spec: BevSpec) -> np.ndarray:
     return np.array([[0.0, -1.0 / m, n / 2 - 0.5], [-1.0 / m, 0.0, n - 0.5], [0.0, 0.0, 1.0]])
 
 
-def _move(
-    raster: np.ndarray, spec: BevSpec, theta_rad: float, shift_rc: tuple[int, int] = (0, 0), margin: int = 0
-) -> np.ndarray:
+def _move(raster: np.ndarray, spec: BevSpec, theta_rad: float, shift_rc: tuple[int, int] = (0, 0)) -> np.ndarray:
     """The raster turned by ``theta`` about the vehicle, then shifted by whole cells:
     out(v) = in(R(-theta) (v - s)). A vehicle at (t, theta) in a node's frame sees the node's
-    view as the turned raster shifted by t. With a ``margin``, the (S, S) result lies that many
-    cells inside a zero border."""
+    view as the turned raster shifted by t; what the move carries off the raster is dropped."""
     c, s = np.cos(-theta_rad), np.sin(-theta_rad)
     pix, inv = _pix_and_inverse(spec)
     turn = pix @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ inv
-    shift = np.array([[1.0, 0.0, -shift_rc[1] - margin], [0.0, 1.0, -shift_rc[0] - margin], [0.0, 0.0, 1.0]])
-    n = spec.size_px + 2 * margin
-    out = cv2.warpAffine(
+    shift = np.array([[1.0, 0.0, -shift_rc[1]], [0.0, 1.0, -shift_rc[0]], [0.0, 0.0, 1.0]])
+    n = spec.size_px
+    return cv2.warpAffine(
         raster, (turn @ shift)[:2], (n, n), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0
     )
-    if margin:  # what the move carries beyond the (S, S) raster is dropped, as without a margin
-        out[:margin], out[-margin:], out[:, :margin], out[:, -margin:] = 0, 0, 0, 0
-    return out
 
 
 @functools.lru_cache(maxsize=8)
@@ -248,33 +242,51 @@ def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float,
     return float(window[i, j]), r + dr, c + dc, window.max(axis=1)
 
 
-def _counted(
-    flat_reference: np.ndarray, cells: np.ndarray, groups: np.ndarray, offsets: np.ndarray, weight: float
+# a group id as one bit per group plus 0x80 for "occupied": two cells' AND is nonzero where both
+# are occupied and above 0x80 where their groups agree (groups 1..7)
+_BITS = np.zeros(256, np.uint8)
+_BITS[1:8] = 0x80 | (1 << np.arange(7))
+
+
+def _bits(groups: np.ndarray) -> np.ndarray:
+    """Group ids (0: empty) -> cells for ``_agreement``."""
+    return _BITS[groups]
+
+
+def _agreement(
+    reference: np.ndarray, border: int, query: np.ndarray, shifts_rc: np.ndarray, weight: float
 ) -> np.ndarray:
-    """(K,) agreement of the query cells at flat indices ``cells`` (of group ``groups``) with the
-    flat reference, each of them moved by each of ``offsets`` (K,) flat indices: (1 + w) [groups
-    agree] - w [both occupied], counted cell by cell."""
-    seen = flat_reference[cells[None, :] + offsets[:, None]]  # (K, cells)
-    agree = (seen == groups).view(np.uint8).sum(axis=1, dtype=np.int32)  # a bool sum is several times slower
-    return (1.0 + weight) * agree - weight * (seen > 0).view(np.uint8).sum(axis=1, dtype=np.int32)
+    """(K,) agreement of ``query`` (S, S) moved by each of ``shifts_rc`` (K, 2: whole rows, columns)
+    with ``reference``, which lies inside a zero border of ``border`` cells (S + 2 border square),
+    both as ``_bits``: (1 + w) [groups agree] - w [both occupied], over the raster (a cell moved
+    off it sees nothing). A whole-raster AND a shift (OpenCV): two to three times cheaper than
+    gathering the occupied cells (the counting of 77a8fd5), and no listing of them per heading."""
+    n = query.shape[0]
+    shifts_rc = np.asarray(shifts_rc, np.int64).reshape(-1, 2)
+    if len(shifts_rc) and np.abs(shifts_rc).max() > border:
+        raise BevError(f"a shift of {np.abs(shifts_rc).max()} cells reaches past the {border}-cell border")
+    both_at = np.empty_like(query)
+    out = np.empty(len(shifts_rc))
+    for i, (r, c) in enumerate(shifts_rc.tolist()):
+        cv2.bitwise_and(reference[border + r : border + r + n, border + c : border + c + n], query, dst=both_at)
+        both = cv2.countNonZero(both_at)
+        agree = cv2.countNonZero(cv2.compare(both_at, 0x80, cv2.CMP_GT))
+        out[i] = (1.0 + weight) * agree - weight * both
+    return out
 
 
 def _counted_peak(
-    reference: np.ndarray, margin: int, query: np.ndarray, weight: float, window: int
+    reference: np.ndarray, border: int, query: np.ndarray, weight: float, window: int
 ) -> tuple[float, float, float]:
     """Peak (score, row shift, column shift; cells, refined by a parabola) of ``query``'s
-    agreement with ``reference`` over shifts within ``window`` cells, both group ids inside a
-    zero border of ``margin`` > ``window`` cells; counted over the query's occupied cells: for a
-    few shifts at full resolution this is several times cheaper than a correlation by DFT, and exact."""
-    if query.shape != reference.shape:
-        raise BevError(f"query {query.shape} and reference {reference.shape} differ")
-    base = np.flatnonzero(query)
-    groups = query.ravel()[base]
-    width = reference.shape[1]
-    flat = reference.ravel()
+    agreement with ``reference`` over shifts within ``window`` < ``border`` cells (``_agreement``'s
+    arguments): for a few shifts at full resolution this is several times cheaper than a
+    correlation by DFT, and exact."""
+    if reference.shape != (query.shape[0] + 2 * border,) * 2:
+        raise BevError(f"query {query.shape} and reference {reference.shape} with a {border}-cell border differ")
 
     def at(shifts: np.ndarray) -> np.ndarray:  # (K, 2) row, column shifts -> (K,) scores
-        return _counted(flat, base, groups, shifts[:, 0] * width + shifts[:, 1], weight)
+        return _agreement(reference, border, query, shifts, weight)
 
     d = np.arange(-window, window + 1)
     grid = np.stack(np.meshgrid(d, d, indexing="ij"), axis=-1).reshape(-1, 2)
@@ -295,9 +307,9 @@ def _counted_peak(
 
 class _Lattice:
     """A query's agreement with a reference at whole-cell shifts and headings ``theta0 + k * step``,
-    for the points (k, row shift, column shift) of the box ``lo``..``hi`` (inclusive), counted over
-    the query's occupied cells (as ``_counted_peak``) and kept: a climb asks for the same points
-    again. Both rasters hold group ids; ``reference`` lies inside a zero border of ``margin`` cells."""
+    for the points (k, row shift, column shift) of the box ``lo``..``hi`` (inclusive), counted as
+    ``_agreement`` counts and kept: a climb asks for the same points again. Both rasters as
+    ``_bits``; ``reference`` lies inside a zero border of ``margin`` cells."""
 
     def __init__(
         self,
@@ -312,37 +324,34 @@ class _Lattice:
         hi: np.ndarray,
     ):
         n = spec.size_px
-        border = int(np.abs(np.concatenate([lo[1:], hi[1:]])).max()) + 1  # the largest shift asked for
-        self._width = n + 2 * border
-        padded = np.zeros((self._width, self._width), np.uint8)
-        padded[border : border + n, border : border + n] = reference[margin : margin + n, margin : margin + n]
-        self._flat, self._border = padded.ravel(), border
+        border = int(np.abs(np.concatenate([lo[1:], hi[1:]])).max())  # the largest shift asked for
+        self._reference = np.zeros((n + 2 * border,) * 2, np.uint8)
+        self._reference[border : border + n, border : border + n] = reference[margin : margin + n, margin : margin + n]
+        self._border = border
         self._query, self._spec, self._weight = query, spec, weight
         self._theta0, self._step, self._lo = theta0_rad, step_rad, np.asarray(lo)
         self._known = np.full(tuple(np.asarray(hi) - self._lo + 1), np.nan)
-        self._turned: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._turned: dict[int, np.ndarray] = {}
 
     def scores(self, points: np.ndarray) -> np.ndarray:
         """(K,) agreement at ``points`` (K, 3) of the box."""
         at = tuple((np.asarray(points) - self._lo).T)
-        todo = np.isnan(self._known[at])
-        for k in np.unique(points[todo, 0]):
-            base, groups = self._turn(int(k))
-            rc = np.unique(points[todo & (points[:, 0] == k), 1:], axis=0)
-            self._known[int(k) - self._lo[0], rc[:, 0] - self._lo[1], rc[:, 1] - self._lo[2]] = _counted(
-                self._flat, base, groups, rc[:, 0] * self._width + rc[:, 1], self._weight
+        todo: dict[int, set[tuple[int, int]]] = {}  # heading -> shifts (a point asked twice is counted once)
+        for k, r, c in points[np.isnan(self._known[at])].tolist():
+            todo.setdefault(k, set()).add((r, c))
+        for k, shifts in todo.items():
+            rc = np.array(sorted(shifts))
+            self._known[k - self._lo[0], rc[:, 0] - self._lo[1], rc[:, 1] - self._lo[2]] = _agreement(
+                self._reference, self._border, self._turn(k), rc, self._weight
             )
         return self._known[at]
 
     def heading(self, k: float) -> float:
         return self._theta0 + k * self._step
 
-    def _turn(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Flat indices (in the bordered reference) and groups of the query's occupied cells, turned."""
+    def _turn(self, k: int) -> np.ndarray:
         if k not in self._turned:
-            turned = _move(self._query, self._spec, self.heading(k))
-            rows, cols = np.nonzero(turned)
-            self._turned[k] = ((rows + self._border) * self._width + cols + self._border, turned[rows, cols])
+            self._turned[k] = _move(self._query, self._spec, self.heading(k))
         return self._turned[k]
 
 
@@ -407,7 +416,9 @@ class Registrar:
         if unknown:
             raise BevError(f"along_classes {', '.join(unknown)} are not classes of this map")
         along = np.isin(np.asarray(class_names), conf.along_classes)
-        self._along_lut = np.where(along, self._lut, 0).astype(np.uint8) if conf.along_classes else None
+        # class id -> _bits of its group (of its group among along_classes)
+        self._bits_lut = _BITS[self._lut]
+        self._along_bits = _BITS[np.where(along, self._lut, 0)] if conf.along_classes else None
         self._n_groups = int(self._lut.max())
         self._references = references
         # spectra per reference; bounded where references are many (keyframes), least recent out
@@ -429,7 +440,7 @@ class Registrar:
             g = self._lut[self._references[node]]
             w = self.conf.mismatch_weight
             coarse = _Level(_channels(g, self._n_groups, self.conf.coarse_factor), self._pad_c, w)
-            fine = np.pad(g, self.FINE_WINDOW + 1) if self.conf.fine else None  # for _counted_peak
+            fine = np.pad(_bits(g), self.FINE_WINDOW + 1) if self.conf.fine else None  # for _agreement
             got = (coarse, fine)
             with self._lock:
                 self._cache[node] = got
@@ -475,9 +486,10 @@ class Registrar:
         guess (``_climb``; for guesses a few cells from the truth); the spread along x is the best's
         alone (NaN for the others)."""
         q_groups = self._lut[query]
+        q_bits = self._bits_lut[query] if self.conf.fine else None
         windows = half_windows if half_windows is not None else [None] * len(nodes)
         if climb:
-            return self._climbed(query, q_groups, nodes, guesses_rel, windows, share)
+            return self._climbed(query, q_groups, q_bits, nodes, guesses_rel, windows, share)
         coarse = []
         for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
             g = np.asarray(g, np.float64)
@@ -492,7 +504,7 @@ class Registrar:
         for i in close:
             score, r, col, theta, spread_x_m = coarse[i]
             if self.conf.fine:
-                score, r, col, theta = self._fine(q_groups, int(nodes[i]), r, col, theta)
+                score, r, col, theta = self._fine(q_bits, int(nodes[i]), r, col, theta)
             guess = np.asarray(guesses_rel[i], np.float64)
             found.append(
                 (int(i), self._finish(query, int(nodes[i]), guess, windows[i], (score, r, col, theta, spread_x_m)))
@@ -503,18 +515,19 @@ class Registrar:
         self,
         query: np.ndarray,
         q_groups: np.ndarray,
+        q_bits: np.ndarray | None,
         nodes: list[int] | np.ndarray,
         guesses_rel: list[np.ndarray] | np.ndarray,
         windows: list[tuple[float, ...] | None] | np.ndarray,
         share: float,
     ) -> list[tuple[int, Registration]]:
         """``register_close`` with ``climb``."""
-        if not self.conf.fine:
+        if q_bits is None:
             raise BevError("registration without the coarse pass needs the fine pass (RegisterConfig.fine)")
         found, headings = [], []
         for k, (n, g, w) in enumerate(zip(nodes, guesses_rel, windows, strict=True)):
             guess = np.asarray(g, np.float64)
-            score, r, col, theta = self._climb(q_groups, int(n), guess, w)
+            score, r, col, theta = self._climb(q_bits, int(n), guess, w)
             headings.append(theta)
             found.append((k, self._finish(query, int(n), guess, w, (score, r, col, theta, float("nan")))))
         kept = _keep_close(found, share)
@@ -540,7 +553,7 @@ class Registrar:
         score, r, col, theta, spread_x_m = optimum
         # the spread along x stays that of all classes: the along profile's made the highway's
         # other lane over-confident in a replay (the issue note)
-        if self._along_lut is not None:
+        if self._along_bits is not None:
             r = self._along(query, node, guess, half, r, col, theta)
         m = self.spec.m_per_px
         # translation t (m) shows as a shift of (drow, dcol) = -(t_x, t_y) / m_per_px
@@ -576,7 +589,7 @@ class Registrar:
         return score * f * f, r_c * f, c_c * f, theta, spread(profile, m * f, self.SPREAD_TEMPERATURE)
 
     def _fine(
-        self, q_groups: np.ndarray, node: int, r: float, col: float, theta: float
+        self, q_bits: np.ndarray, node: int, r: float, col: float, theta: float
     ) -> tuple[float, float, float, float]:
         """The coarse optimum refined at full resolution: a few cells and three headings around it."""
         reference = self._levels(node)[1]
@@ -585,7 +598,7 @@ class Registrar:
         found = []
         for dt in (-step, 0.0, step):
             th = theta + np.deg2rad(dt)
-            s, dr, dc = _counted_peak(reference, w + 1, _move(q_groups, self.spec, th, pre, w + 1), weight, w)
+            s, dr, dc = _counted_peak(reference, w + 1, _move(q_bits, self.spec, th, pre), weight, w)
             found.append((s, pre[0] + dr, pre[1] + dc, th))
         scores = [x[0] for x in found]
         i = int(np.argmax(scores))
@@ -595,7 +608,7 @@ class Registrar:
         return score, r, col, theta
 
     def _climb(
-        self, q_groups: np.ndarray, node: int, guess: np.ndarray, half: tuple[float, ...] | None
+        self, q_bits: np.ndarray, node: int, guess: np.ndarray, half: tuple[float, ...] | None
     ) -> tuple[float, float, float, float]:
         """As ``_coarse`` then ``_fine`` (score, row and column shift in full cells, heading), without
         searching the window: from ``guess``, on to the best of the whole-cell shifts within
@@ -613,7 +626,7 @@ class Registrar:
         step_rad = float(np.deg2rad(c.fine_step_deg))
         reference = self._levels(node)[1]
         lattice = _Lattice(
-            reference, self.FINE_WINDOW + 1, q_groups, self.spec, c.mismatch_weight, guess[2], step_rad, lo, hi
+            reference, self.FINE_WINDOW + 1, q_bits, self.spec, c.mismatch_weight, guess[2], step_rad, lo, hi
         )
         w = self.CLIMB_REACH
         shifts = np.array([0, *[d for j in range(1, w + 1) for d in (-j, j)]])  # centre first
@@ -645,12 +658,10 @@ class Registrar:
         across, searched along x with ``along_classes`` alone (full resolution) within
         ``along_window_m`` of ``r`` and the step's window around ``guess``; ``r`` where the query
         shows too few of them."""
-        turned = _move(self._along_lut[query], self.spec, theta)
-        rows_q, cols_q = np.nonzero(turned)
-        if len(rows_q) < self.ALONG_MIN_CELLS:
+        turned = _move(self._along_bits[query], self.spec, theta)
+        if cv2.countNonZero(turned) < self.ALONG_MIN_CELLS:
             return r
-        groups_q = turned[rows_q, cols_q]
-        m, n, w = self.spec.m_per_px, self.spec.size_px, self.conf.mismatch_weight
+        m, n = self.spec.m_per_px, self.spec.size_px
         hx = self.conf.search_x_m if half is None else min(half[0], self.conf.search_x_m)
         centre = -guess[0] / m  # translation t shows as a shift of -t / m_per_px
         near = self.conf.along_window_m / m
@@ -658,13 +669,12 @@ class Registrar:
         shifts = np.arange(int(np.floor(lo)), int(np.ceil(hi)) + 1)
         if not len(shifts):
             return r
-        cols_q = cols_q + int(round(col))
-        keep = (cols_q >= 0) & (cols_q < n)  # cells shifted off the raster's sides see nothing
-        rows_q, cols_q, groups_q = rows_q[keep], cols_q[keep], groups_q[keep]
-        reach = int(max(abs(shifts[0]), abs(shifts[-1])))
-        ref = np.zeros((n + 2 * reach, n), np.uint8)  # nor do those shifted off its ends (np.pad is slower)
-        ref[reach : reach + n] = self._along_lut[self._references[node]]
-        profile = _counted(ref.ravel(), (rows_q + reach) * n + cols_q, groups_q, shifts * n, w)
+        across = int(round(col))
+        border = int(max(abs(shifts[0]), abs(shifts[-1]), abs(across)))
+        ref = np.zeros((n + 2 * border,) * 2, np.uint8)  # cells moved off the raster see nothing
+        ref[border : border + n, border : border + n] = self._along_bits[self._references[node]]
+        rc = np.stack([shifts, np.full(len(shifts), across)], axis=1)
+        profile = _agreement(ref, border, turned, rc, self.conf.mismatch_weight)
         k = int(np.argmax(profile))
         if profile[k] <= 0:  # nothing of them agrees anywhere in the window
             return r

@@ -386,7 +386,7 @@ def _agreement_by_brute_force(ref: np.ndarray, query: np.ndarray, shift_rc: tupl
 
 
 def test_the_correlation_and_the_cell_count_agree_with_a_brute_force_count():
-    from sbev.register import _channels, _counted_peak, _Level
+    from sbev.register import _agreement, _bits, _channels, _counted_peak, _Level
 
     rng = np.random.default_rng(5)
     n, groups, weight = 24, 6, 0.7
@@ -399,9 +399,19 @@ def test_the_correlation_and_the_cell_count_agree_with_a_brute_force_count():
         assert scores[shift[0] % 32, shift[1] % 32] == pytest.approx(
             _agreement_by_brute_force(ref, query, shift, weight), abs=1e-3
         )
+    # the cell count at whole shifts, those reaching off the raster included
+    m = 6
+    shifts = np.array([(0, 0), (2, -1), (-3, 4), (5, 5), (-6, 6), (6, -6), (-6, 0)])
+    np.testing.assert_allclose(
+        _agreement(np.pad(_bits(ref), m), m, _bits(query), shifts, weight),
+        [_agreement_by_brute_force(ref, query, tuple(s), weight) for s in shifts],
+        atol=1e-9,
+    )
+    with pytest.raises(BevError, match="border"):
+        _agreement(np.pad(_bits(ref), m), m, _bits(query), np.array([(7, 0)]), weight)
     # the count's peak is the best whole shift within its window, moved by a parabola
     m, w = 3, 2
-    best, dr, dc = _counted_peak(np.pad(ref, m), m, np.pad(query, m), weight, w)
+    best, dr, dc = _counted_peak(np.pad(_bits(ref), m), m, _bits(query), weight, w)
     brute = {
         (r, c): _agreement_by_brute_force(ref, query, (r, c), weight)
         for r in range(-w, w + 1)
