@@ -259,20 +259,25 @@ def _agreement(
     """(K,) agreement of ``query`` (S, S) moved by each of ``shifts_rc`` (K, 2: whole rows, columns)
     with ``reference``, which lies inside a zero border of ``border`` cells (S + 2 border square),
     both as ``_bits``: (1 + w) [groups agree] - w [both occupied], over the raster (a cell moved
-    off it sees nothing). A whole-raster AND a shift (OpenCV): two to three times cheaper than
-    gathering the occupied cells (the counting of 77a8fd5), and no listing of them per heading."""
+    off it sees nothing). Each shift's window of the reference ANDed with the query, its bits
+    counted (a cell's AND holds the occupied bit where both are occupied, and a group bit too where
+    they agree), all shifts in a few whole-array numpy calls: a call per shift (OpenCV's) was as
+    fast on one thread, and three times slower with 8 threads passing the GIL between its many calls."""
     n = query.shape[0]
     shifts_rc = np.asarray(shifts_rc, np.int64).reshape(-1, 2)
     if len(shifts_rc) and np.abs(shifts_rc).max() > border:
         raise BevError(f"a shift of {np.abs(shifts_rc).max()} cells reaches past the {border}-cell border")
-    both_at = np.empty_like(query)
-    out = np.empty(len(shifts_rc))
-    for i, (r, c) in enumerate(shifts_rc.tolist()):
-        cv2.bitwise_and(reference[border + r : border + r + n, border + c : border + c + n], query, dst=both_at)
-        both = cv2.countNonZero(both_at)
-        agree = cv2.countNonZero(cv2.compare(both_at, 0x80, cv2.CMP_GT))
-        out[i] = (1.0 + weight) * agree - weight * both
-    return out
+    windows = np.lib.stride_tricks.sliding_window_view(reference, (n, n))
+    both_at = windows[border + shifts_rc[:, 0], border + shifts_rc[:, 1]]  # (K, S, S), a copy
+    both_at &= query
+    flat = both_at.reshape(len(shifts_rc), -1)
+    occupied = np.uint8(0x80)
+    if flat.shape[1] % 8 == 0:  # eight cells a word: fewer to count
+        flat, occupied = flat.view(np.uint64), np.uint64(0x8080808080808080)
+    bits = np.bitwise_count(flat).sum(axis=1, dtype=np.int64)  # both occupied + agreeing
+    flat &= occupied
+    both = np.bitwise_count(flat).sum(axis=1, dtype=np.int64)
+    return (1.0 + weight) * (bits - both) - weight * both
 
 
 def _counted_peak(
