@@ -246,6 +246,8 @@ def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float,
 # are occupied and above 0x80 where their groups agree (groups 1..7)
 _BITS = np.zeros(256, np.uint8)
 _BITS[1:8] = 0x80 | (1 << np.arange(7))
+if max(_GROUPS_BY_NAME.values()) > 7:  # an eighth group would count as empty
+    raise BevError("class groups must fit the seven group bits of _BITS")
 
 
 def _bits(groups: np.ndarray) -> np.ndarray:
