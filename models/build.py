@@ -243,9 +243,14 @@ def _external_segmenter(config_path: Path, staging: Path, threads: int) -> tuple
     }
 
 
+def stereo_config(conf: MapBuildConfig) -> StereoConfig:
+    """The stereo settings a map built with ``conf`` makes its S-BEVs with (and saves)."""
+    return StereoConfig(image_scale=conf.stereo_scale)
+
+
 def _sbevs(drives, conf: MapBuildConfig, segmenter, progress: bool) -> np.ndarray:
     depth = "gt" if "depth" in conf.oracle else "stereo"
-    stereo = StereoConfig(image_scale=conf.stereo_scale)
+    stereo = stereo_config(conf)
     return np.concatenate(
         [drive_sbev_array(d, conf.bev, segmenter, depth, stereo, progress=progress)[0] for d in drives]
     )
@@ -625,7 +630,7 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
             "measurement_covariance": covs["regressor"].tolist(),
             "fine_pose": json.loads(conf.fine_pose.model_dump_json()),
             "fine_pose_covariance": {k: v.tolist() for k, v in covs.items() if k != "regressor"},
-            "stereo": StereoConfig(image_scale=conf.stereo_scale).model_dump(),
+            "stereo": stereo_config(conf).model_dump(),
             "training": {
                 **json.loads(conf.model_dump_json()),
                 "pose_scale_m": scale,

@@ -53,6 +53,9 @@ def bench_stereo(config: StereoConfig | None = None, repeats: int = 5) -> dict:
     return {
         "bad2_sgbm": bad_pixel_rate(d_plain, v_plain, gt),
         "bad2_default": bad_pixel_rate(d_def, v_def, gt),
+        "bad2_sgbm_estimated": bad_pixel_rate(d_plain, v_plain, gt, missing_is_bad=False),
+        "bad2_default_estimated": bad_pixel_rate(d_def, v_def, gt, missing_is_bad=False),
+        "epe_sgbm_px": end_point_error(d_plain, v_plain, gt),
         "epe_default_px": end_point_error(d_def, v_def, gt),
         "density_default": float(v_def.mean()),
         "ms_motorcycle": _median_ms(lambda: default.disparity(left, right), repeats),

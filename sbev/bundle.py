@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sbev.bev import BevSpec
 from sbev.errors import SbevError
 from sbev.register import FinePoseConfig
+from sbev.stereo import StereoConfig
 
 FORMAT_VERSION = 1
 MAX_MEMBERS = 64
@@ -94,6 +95,10 @@ class Manifest(BaseModel):
     metrics: dict[str, Any] = {}
     timings_s: dict[str, float] = {}
     files: dict[str, str]  # name -> sha256
+
+    def stereo_config(self) -> StereoConfig:
+        """The stereo settings the map's S-BEVs were made with, which its queries must use too."""
+        return StereoConfig.model_validate(self.stereo)
 
     def covariance(self, fine_pose: str) -> tuple[tuple[float, float, float], ...] | None:
         """The measurement covariance (vehicle frame) of a fine pose, None where the map has none."""

@@ -101,6 +101,15 @@ class KeyframeConfig(BaseModel):
     )
     search: RegisterConfig = RegisterConfig(search_x_m=1.5, search_y_m=1.0, search_deg=1.5)
     candidates: int = Field(2, ge=1, le=8, description="nearest keyframes registered against")
+    # A registration is drawn toward its keyframe's viewpoint, more from behind it: on the highway
+    # (a keyframe every 2.4 m) from the truth against one keyframe, 0.6 m ahead for a vehicle 1-2.5 m
+    # behind it, 0.05-0.3 m back for one as far ahead; on KITTI 00 (a keyframe every 2 m, frames a
+    # metre apart) under 0.1 m either way, and the two nearest, one either side, cancel it better
+    behind_first: bool = Field(
+        False,
+        description="the candidates are the nearest keyframes behind the vehicle (nearest first), those ahead "
+        "only where too few are behind",
+    )
     # Each keyframe's S-BEV carries its own stereo range errors; two seen from either side of the
     # vehicle err apart, and their poses' mean errs less than the better one's (replays of KITTI 00
     # fog, rain and night on one map: wrong nodes 31 -> 19, fog's raw longitudinal MAE 0.18 -> 0.12 m)
@@ -731,12 +740,18 @@ class KeyframeRefiner:
         self._registrar = Registrar(rasters, spec, class_names, search, cache_size=conf.cache_size)
 
     def near(self, pose_map: np.ndarray) -> np.ndarray:
-        """Ids of the candidate keyframes for a vehicle at ``pose_map``, nearest first."""
+        """Ids of the candidate keyframes for a vehicle at ``pose_map``, nearest first (with
+        ``behind_first``, those behind it first)."""
         c = self.conf
         dist = np.hypot(*(self.poses_map[:, :2] - pose_map[:2]).T)
         turn = np.abs(angle_diff(self.poses_map[:, 2], pose_map[2]))
         ok = np.nonzero((dist <= c.max_distance_m) & (turn <= np.deg2rad(c.max_heading_deg)))[0]
-        return ok[np.argsort(dist[ok])[: c.candidates]]
+        rank = dist[ok]
+        if c.behind_first:
+            kf = self.poses_map[ok]
+            ahead_m = np.cos(kf[:, 2]) * (pose_map[0] - kf[:, 0]) + np.sin(kf[:, 2]) * (pose_map[1] - kf[:, 1])
+            rank = rank + np.where(ahead_m >= 0.0, 0.0, 2.0 * c.max_distance_m)  # the vehicle ahead of it first
+        return ok[np.argsort(rank, kind="stable")[: c.candidates]]
 
     def register(
         self,

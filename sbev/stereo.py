@@ -43,6 +43,18 @@ class StereoConfig(BaseModel):
     wls: bool = True
     wls_lambda: float = Field(4000.0, gt=0.0)
     wls_sigma_color: float = Field(1.0, gt=0.0)
+    # The WLS factory turns the left matcher's own speckle filter, left-right check and uniqueness
+    # test off, so every pixel WLS smoothed into is kept. With 0.5, in the highway's rain the far
+    # pixels' disparity bias at 30-40 m fell 0.22 -> 0.05 px and depth errors halved, at 39 % of the
+    # pixels; the maps rebuilt with it localized no better (mini suites, rain 98.0 -> 98.2 % but KITTI
+    # 00 fog 99.7 -> 99.3 %): kept as an option, off
+    wls_min_confidence: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="with WLS, pixels its confidence map (the left-right check it runs) rates below this are "
+        "invalid (0: keep every pixel)",
+    )
     min_depth_m: float = Field(0.5, ge=0.0)
     max_depth_m: float = Field(80.0, gt=0.0)
 
@@ -117,6 +129,8 @@ class StereoMatcher:
         disp = raw.astype(np.float32) / 16.0
         # WLS extrapolates into unmatched areas and can overflow; only the searched range is real.
         valid = (disp > max(c.min_disparity, 0)) & (disp <= c.min_disparity + c.num_disparities)
+        if c.wls and c.wls_min_confidence > 0:
+            valid &= self._wls.getConfidenceMap() >= 255.0 * c.wls_min_confidence  # the map is 0..255
         disp[~valid] = 0.0
         if c.image_scale != 1.0:
             disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_NEAREST) / c.image_scale
@@ -133,14 +147,22 @@ class StereoMatcher:
         return DepthResult(disparity_px=disp, depth_m=depth, valid=valid)
 
 
-def bad_pixel_rate(disparity_px: np.ndarray, valid: np.ndarray, gt_px: np.ndarray, threshold_px: float = 2.0) -> float:
-    """Share of pixels with finite ground truth that have no estimate or err > threshold."""
+def bad_pixel_rate(
+    disparity_px: np.ndarray,
+    valid: np.ndarray,
+    gt_px: np.ndarray,
+    threshold_px: float = 2.0,
+    missing_is_bad: bool = True,
+) -> float:
+    """Share of pixels with finite ground truth that have no estimate or err > threshold
+    (``missing_is_bad`` False: the share of those with an estimate that err > threshold)."""
     finite = np.isfinite(gt_px)
-    if not finite.any():
-        raise StereoError("ground truth has no finite pixels")
+    scored = finite if missing_is_bad else finite & valid
+    if not scored.any():
+        raise StereoError("ground truth has no finite pixels" + ("" if missing_is_bad else " with an estimate"))
     err = np.abs(disparity_px - np.where(finite, gt_px, 0.0))
     bad = ~valid | (err > threshold_px)
-    return float(bad[finite].mean())
+    return float(bad[scored].mean())
 
 
 def end_point_error(disparity_px: np.ndarray, valid: np.ndarray, gt_px: np.ndarray) -> float:

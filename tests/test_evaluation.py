@@ -128,6 +128,18 @@ def test_shipped_suites_are_valid():
         load_suite(path)
 
 
+def test_a_suites_build_overrides_merge_into_the_defaults_at_every_depth():
+    from sbev.evaluation.runner import _build_conf
+
+    suite = load_suite(SUITES / "highway.json")
+    conf = _build_conf(suite, "base", (), None)
+    assert conf.fine_pose.keyframes.behind_first is True  # the highway's map takes the keyframes behind first
+    assert conf.fine_pose.method == "register" and conf.fine_pose.keyframes.candidates == 2  # the rest: defaults
+    assert conf.augment.lateral_m == 3.5 and conf.augment.longitudinal_m == 1.5
+    kitti = _build_conf(load_suite(SUITES / "kitti00-weathers.json"), "base", (), None)
+    assert kitti.fine_pose.keyframes.behind_first is False
+
+
 def test_vote_prefers_the_node_with_most_weight():
     rows = np.array([[3, 5, 5, 5, 5], [3, 5, 5, 5, 3], [4, -1, -1, -1, -1]])
     # weights 1, 1/2, 1/3, 1/4, 1/5: 5 outvotes the nearest row (1.28 > 1), but not 3 + 1/5 (1.08 < 1.2)

@@ -220,6 +220,19 @@ def test_keyframes_far_away_or_facing_back_leave_the_pose_alone():
         KeyframeRefiner(np.stack([ref] * 2), poses, SPEC, NAMES, KeyframeConfig())
 
 
+def test_behind_first_takes_the_keyframes_behind_the_vehicle_before_nearer_ones_ahead():
+    ref = street(9)
+    theta = np.deg2rad(30.0)  # along a road at 30 deg: behind and ahead in the keyframes' own heading
+    along = np.array([-3.0, -1.2, 0.3, 2.0, 4.5])
+    poses = np.stack([along * np.cos(theta), along * np.sin(theta), np.full(5, theta)], axis=1)
+    vehicle = np.array([0.0, 0.0, theta])
+    rasters = np.stack([ref] * 5)
+    assert list(KeyframeRefiner(rasters, poses, SPEC, NAMES, KeyframeConfig()).near(vehicle)) == [2, 1]
+    behind = KeyframeRefiner(rasters, poses, SPEC, NAMES, KeyframeConfig(behind_first=True, candidates=3))
+    assert list(behind.near(vehicle)) == [1, 0, 2]  # both behind, nearest first, then the nearest ahead
+    assert list(behind.near(np.array([-4.0 * np.cos(theta), -4.0 * np.sin(theta), theta]))) == [0, 1, 2]  # none behind
+
+
 def test_the_reference_cache_is_bounded():
     refs = np.stack([street(s) for s in range(4)])
     reg = Registrar(refs, SPEC, NAMES, RegisterConfig(), cache_size=2)

@@ -60,6 +60,7 @@ def test_metrics():
     est = np.array([[1.0, 5.0, 0.0, 0.0]])
     valid = np.array([[True, True, False, False]])
     assert bad_pixel_rate(est, valid, gt) == pytest.approx(2 / 3)  # one wrong, one missing, inf ignored
+    assert bad_pixel_rate(est, valid, gt, missing_is_bad=False) == pytest.approx(1 / 2)  # one wrong of two
     assert end_point_error(est, valid, gt) == pytest.approx(1.5)
 
 
@@ -70,3 +71,13 @@ def test_default_beats_plain_sgbm_on_middlebury_motorcycle():
     ours, plain = bad_pixel_rate(d, v, gt), bad_pixel_rate(p, pv, gt)
     assert ours <= 0.20
     assert ours < plain
+
+
+def test_the_wls_confidence_keeps_fewer_pixels_each_nearer_the_truth():
+    left, right, gt = motorcycle_pair()
+    d, v = StereoMatcher().disparity(left, right)
+    c, cv = StereoMatcher(StereoConfig(wls_min_confidence=0.5)).disparity(left, right)
+    assert 0.7 <= cv.mean() < v.mean()
+    assert cv[~v].sum() == 0  # a subset: the same filtered disparities, fewer of them kept
+    assert end_point_error(c, cv, gt) < 0.6 * end_point_error(d, v, gt)
+    assert bad_pixel_rate(c, cv, gt, missing_is_bad=False) < 0.5 * bad_pixel_rate(d, v, gt, missing_is_bad=False)

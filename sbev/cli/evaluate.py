@@ -39,7 +39,6 @@ def run_localize(
     from sbev.localizer import Localizer
     from sbev.pipeline import drive_sbev_array
     from sbev.routes import tum_text
-    from sbev.stereo import StereoConfig
     from sbev.tracking import TrackConfig
 
     if out.suffix.lower() not in (".tum", ".txt"):
@@ -55,7 +54,7 @@ def run_localize(
         segmenter = getattr(drive, "label_segmenter", lambda: None)()
         if segmenter is None:
             raise ConfigError(f"{bundle_path}: the map has no segmenter and the drive has no label images")
-    stereo = StereoConfig.model_validate(m.stereo)
+    stereo = m.stereo_config()
     rasters, _ = drive_sbev_array(drive, m.bev_spec, segmenter, "stereo", stereo, drive.deployed_odometry())
     run = replay(loc, drive, TrackConfig(vote_k=vote_k, gated=gated and use_filter, use_gnss=gnss), rasters=rasters)
     poses = run.pose_fused if use_filter else run.pose_raw

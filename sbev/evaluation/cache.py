@@ -20,7 +20,6 @@ from sbev.errors import ConfigError
 from sbev.io import atomic_write_json
 from sbev.pipeline import drive_sbev_array
 from sbev.sim.scene import SimConfig
-from sbev.stereo import StereoConfig
 
 CACHE_VERSION = 1  # bump when what a key produces changes
 
@@ -84,7 +83,7 @@ def bundle_sbevs(
     drive = open_drive(drive_path)
     segmenter = drive.label_segmenter() if "labels" in oracle else bundle.segmenter(threads)
     depth = "gt" if "depth" in oracle else "stereo"
-    stereo = StereoConfig.model_validate(m.stereo)
+    stereo = m.stereo_config()
     rasters, ms = drive_sbev_array(drive, m.bev_spec, segmenter, depth, stereo, odometry, progress)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(f".tmp{os.getpid()}.npy")
@@ -96,10 +95,12 @@ def bundle_sbevs(
 
 def build_map(cache: Path, conf, drives: list[Path], progress: bool) -> Path:
     """The bundle for ``conf`` on ``drives``, built only when not cached."""
-    from models.build import BUILD_REVISION
+    from models.build import BUILD_REVISION, stereo_config
     from models.build import main as build
 
-    key = key_of("bundle", BUILD_REVISION, json.loads(conf.model_dump_json()), [drive_key(p) for p in drives])
+    # the stereo settings too: their defaults are code, not config, and make every S-BEV of the map
+    stereo = stereo_config(conf).model_dump()
+    key = key_of("bundle", BUILD_REVISION, json.loads(conf.model_dump_json()), stereo, [drive_key(p) for p in drives])
     out = cache / "bundles" / f"{key}.tar.gz"
     if not out.is_file():
         out.parent.mkdir(parents=True, exist_ok=True)
