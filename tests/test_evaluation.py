@@ -133,8 +133,9 @@ def test_a_suites_build_overrides_merge_into_the_defaults_at_every_depth():
 
     suite = load_suite(SUITES / "highway.json")
     conf = _build_conf(suite, "base", (), None)
-    assert conf.fine_pose.keyframes.behind_first is True  # the highway's map takes the keyframes behind first
-    assert conf.fine_pose.method == "register" and conf.fine_pose.keyframes.candidates == 2  # the rest: defaults
+    keyframes = conf.fine_pose.keyframes
+    assert keyframes.behind_first is True and keyframes.candidates == 1  # the highway's: the nearest behind
+    assert conf.fine_pose.method == "register" and keyframes.fuse_share == 0.8  # the rest: defaults
     assert conf.augment.lateral_m == 3.5 and conf.augment.longitudinal_m == 1.5
     kitti = _build_conf(load_suite(SUITES / "kitti00-weathers.json"), "base", (), None)
     assert kitti.fine_pose.keyframes.behind_first is False
