@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from models.augment import photometric, random_delta, warp_sbev
 from models.config import MapBuildConfig
+from models.losses import node_contrastive
 from models.nets import AutoEncoder, Regressor, SegNet
 from sbev.bundle import write_bundle
 from sbev.datasets import open_drive
@@ -280,6 +281,16 @@ def _balanced(frames: Frames, n_nodes: int, per_node: int, rng: np.random.Genera
     return rng.permutation(np.concatenate(picks))
 
 
+def _same_node_partners(frames: Frames, sel: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """For each frame of ``sel``, a training frame of the same node drawn at random (it may be
+    itself: its augmented view still differs)."""
+    out = np.empty(len(sel), np.int64)
+    for k, i in enumerate(sel):
+        members = np.nonzero(frames.train & (frames.node == frames.node[i]))[0]
+        out[k] = rng.choice(members)
+    return out
+
+
 def _node_frame_averages(sbev, frames: Frames, nodes_map: np.ndarray, conf: MapBuildConfig) -> np.ndarray:
     """Per node, the pixel-wise average one-hot S-BEV of its training frames, each first moved
     into the node's own frame: (nodes, S, S, C) float16."""
@@ -344,7 +355,17 @@ def _train_autoencoder(
                     for n, r in zip(frames.node[sel], rel, strict=True)
                 ]
                 target = _t(np.stack(views).transpose(0, 3, 1, 2).copy())
-            loss = nn.functional.mse_loss(ae(x), nn.functional.avg_pool2d(target, 2))
+            if c.contrastive_weight > 0:
+                latent = ae.encoder(x)
+                loss = nn.functional.mse_loss(ae.decoder(latent), nn.functional.avg_pool2d(target, 2))
+                partner = _same_node_partners(frames, sel, rng)
+                view, _ = _augment(sbev[partner], conf, rng, conf.ablation != "aug")
+                nodes = torch.from_numpy(frames.node[sel]).to(_DEVICE)
+                loss = loss + c.contrastive_weight * node_contrastive(
+                    latent, ae.encoder(_t(one_hot(view, NUM_CLASSES))), nodes, c.contrastive_temperature
+                )
+            else:  # the paper's loss alone; draws nothing more from rng, so such builds stay as they were
+                loss = nn.functional.mse_loss(ae(x), nn.functional.avg_pool2d(target, 2))
             opt.zero_grad()
             loss.backward()
             opt.step()

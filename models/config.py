@@ -77,6 +77,10 @@ class AutoencoderConf(BaseModel):
     samples_per_node: int = Field(16, ge=1, description="per epoch: the same number for every node")
     batch_size: int = 32
     lr: float = 2e-3
+    # the paper's future work for the other lane: pull two augmented views of a node together in
+    # the latent and push other nodes away (models.losses.node_contrastive); 0 = off, the paper's loss
+    contrastive_weight: float = Field(0.0, ge=0.0, description="weight of the node-contrastive term (0: off)")
+    contrastive_temperature: float = Field(0.1, gt=0.0)
 
 
 class RegressorConf(BaseModel):
