@@ -271,24 +271,21 @@ def _augment(
     return out, deltas
 
 
-def _balanced(frames: Frames, n_nodes: int, per_node: int, rng: np.random.Generator) -> np.ndarray:
+def _members_by_node(frames: Frames, n_nodes: int) -> list[np.ndarray]:
+    """Per node, the ids of its training frames."""
+    return [np.nonzero(frames.train & (frames.node == n))[0] for n in range(n_nodes)]
+
+
+def _balanced(members: list[np.ndarray], per_node: int, rng: np.random.Generator) -> np.ndarray:
     """The same number of training frames for every node (drawn with replacement)."""
-    picks = []
-    for n in range(n_nodes):
-        members = np.nonzero(frames.train & (frames.node == n))[0]
-        if len(members):
-            picks.append(rng.choice(members, per_node, replace=len(members) < per_node))
+    picks = [rng.choice(m, per_node, replace=len(m) < per_node) for m in members if len(m)]
     return rng.permutation(np.concatenate(picks))
 
 
-def _same_node_partners(frames: Frames, sel: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """For each frame of ``sel``, a training frame of the same node drawn at random (it may be
-    itself: its augmented view still differs)."""
-    out = np.empty(len(sel), np.int64)
-    for k, i in enumerate(sel):
-        members = np.nonzero(frames.train & (frames.node == frames.node[i]))[0]
-        out[k] = rng.choice(members)
-    return out
+def _same_node_partners(members: list[np.ndarray], nodes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """For each node of ``nodes``, one of its training frames drawn at random (for a sample of
+    that node it may be the sample itself: its augmented view still differs)."""
+    return np.array([rng.choice(members[n]) for n in nodes], np.int64)
 
 
 def _node_frame_averages(sbev, frames: Frames, nodes_map: np.ndarray, conf: MapBuildConfig) -> np.ndarray:
@@ -339,9 +336,10 @@ def _train_autoencoder(
     ae = AutoEncoder(NUM_CLASSES, size, c.width, c.latent_channels).to(_DEVICE)
     opt = torch.optim.Adam(ae.parameters(), lr=c.lr)
     rng = np.random.default_rng([conf.seed, 31])
+    members = _members_by_node(frames, len(nodes_map))
     ae.train()
     for _ in _bar(range(c.epochs), "autoencoder", progress, unit="epoch"):
-        order = _balanced(frames, len(nodes_map), c.samples_per_node, rng)
+        order = _balanced(members, c.samples_per_node, rng)
         for start in range(0, len(order), c.batch_size):
             sel = order[start : start + c.batch_size]
             batch, delta = _augment(sbev[sel], conf, rng, conf.ablation != "aug")
@@ -355,17 +353,15 @@ def _train_autoencoder(
                     for n, r in zip(frames.node[sel], rel, strict=True)
                 ]
                 target = _t(np.stack(views).transpose(0, 3, 1, 2).copy())
-            if c.contrastive_weight > 0:
-                latent = ae.encoder(x)
-                loss = nn.functional.mse_loss(ae.decoder(latent), nn.functional.avg_pool2d(target, 2))
-                partner = _same_node_partners(frames, sel, rng)
+            latent = ae.encoder(x)
+            loss = nn.functional.mse_loss(ae.decoder(latent), nn.functional.avg_pool2d(target, 2))
+            if c.contrastive_weight > 0:  # off: the paper's loss alone, and no more draws from rng
+                partner = _same_node_partners(members, frames.node[sel], rng)
                 view, _ = _augment(sbev[partner], conf, rng, conf.ablation != "aug")
                 nodes = torch.from_numpy(frames.node[sel]).to(_DEVICE)
                 loss = loss + c.contrastive_weight * node_contrastive(
                     latent, ae.encoder(_t(one_hot(view, NUM_CLASSES))), nodes, c.contrastive_temperature
                 )
-            else:  # the paper's loss alone; draws nothing more from rng, so such builds stay as they were
-                loss = nn.functional.mse_loss(ae(x), nn.functional.avg_pool2d(target, 2))
             opt.zero_grad()
             loss.backward()
             opt.step()
