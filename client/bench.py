@@ -167,12 +167,18 @@ def bench_service(
     stereo_frames: int = 30,
     workers: int | None = None,
     rate_hz: float = 10.0,
+    track_processes: int | None = None,
 ) -> dict:
     """S-BEV frames from ``sessions`` sessions at ``rate_hz`` each (the target case) and as fast as
     they are answered (the ceiling); stereo frames at ``rate_hz`` from one and two sessions. Every
     session drives ``drive_path`` (a drive of the map's world) from its start, with its odometry
-    and GNSS, so the server tracks it as it would a vehicle."""
+    and GNSS, so the server tracks it as it would a vehicle. ``track_processes`` None: the server's
+    default (``Settings.track_processes``)."""
+    from service.settings import Settings
+
     workers = workers or max(1, os.cpu_count() or 1)
+    if track_processes is None:
+        track_processes = Settings.model_fields["track_processes"].default
     drive = open_drive(drive_path)
     local = LocalSbev(bundle, drive.rig)
     speed, yaw, _ = drive.sensor_rows()
@@ -188,7 +194,8 @@ def bench_service(
     from service.process import start_server
 
     with tempfile.TemporaryDirectory(prefix="sbev-bench-") as tmp:
-        server = start_server(bundle, Path(tmp), env={"SBEV_MAX_FPS": "100000", "SBEV_CPU_WORKERS": str(workers)})
+        env = {"SBEV_MAX_FPS": "100000", "SBEV_CPU_WORKERS": str(workers), "SBEV_TRACK_PROCESSES": str(track_processes)}
+        server = start_server(bundle, Path(tmp), env=env)
         http_url, grpc_target = server.http_url, server.grpc_target
         results = []
         try:
@@ -204,7 +211,11 @@ def bench_service(
         finally:
             server.stop()
     return {
-        "machine": {"cpu_count": os.cpu_count(), "server_cpu_workers": workers},
+        "machine": {
+            "cpu_count": os.cpu_count(),
+            "server_cpu_workers": workers,
+            "server_track_processes": track_processes,
+        },
         "bundle": str(bundle),
         "drive": str(drive_path),
         "drive_looped": {"sbev": sbev_looped, "stereo": stereo_looped},

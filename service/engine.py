@@ -26,7 +26,7 @@ from sbev.filter import FilterError, LocalizationFilter
 from sbev.geometry import covariance_map_from_vehicle
 from sbev.localizer import Measurement
 from sbev.pipeline import FramePipeline
-from sbev.tracking import TrackConfig, measurement_covariance, track_step
+from sbev.tracking import TrackConfig, measurement_covariance
 from service import images
 from service.errors import Conflict, Invalid, NotFound, TooMany, Unauthorized, Unavailable
 from service.maps import MapRuntime, MapStore
@@ -34,6 +34,7 @@ from service.metrics import Metrics
 from service.schemas import FrameMeta, FrameOut, MeasurementOut, Pose, SessionCreate, SessionOut
 from service.sessions import SessionState, SessionStore, key_hash, new_session_id
 from service.settings import Settings
+from service.track_pool import StepInputs, TrackPool, step_bytes
 
 _CAS_ATTEMPTS = 16
 _LAST_SBEVS_KEPT = 256  # sessions whose latest S-BEV the live page can show
@@ -77,7 +78,14 @@ class Engine:
         self.store = store
         self.metrics = metrics or Metrics()
         self.track = TrackConfig()
-        self.executor = ThreadPoolExecutor(settings.cpu_workers, thread_name_prefix="sbev-cpu")
+        # a thread waiting on a tracking process holds no core: one more per process keeps them fed
+        # while other threads decode frames and talk to the session store
+        self.executor = ThreadPoolExecutor(
+            settings.cpu_workers + settings.track_processes, thread_name_prefix="sbev-cpu"
+        )
+        self.track_pool = TrackPool(settings.track_processes) if settings.track_processes else None
+        if self.track_pool is not None and maps.active is not None:
+            self.track_pool.warm(maps.active.recipe())  # before the server says it is ready
         self._local = threading.local()
         self._in_flight: asyncio.Semaphore | None = None
         self.closing = False  # set at shutdown: live streams end so the server can drain
@@ -96,6 +104,8 @@ class Engine:
 
     def close(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)
+        if self.track_pool is not None:
+            self.track_pool.close()
         self.store.close()
 
     def runtime(self) -> MapRuntime:
@@ -268,22 +278,26 @@ class Engine:
                 timings["accumulate"] = (time.perf_counter() - t) * 1e3
             state.sbev_bytes = online.to_bytes()
             gnss = meta.gnss
-            step = track_step(
-                rt.localizer,
-                filt,
-                self.track,
+            inputs = StepInputs(
                 meta.timestamp_s,
                 meta.speed_mps,
                 meta.yaw_rate_radps,
-                raster=sbev,
-                gnss_xy_m=None if gnss is None else np.array([gnss.x_m, gnss.y_m]),
-                gnss_sigma_m=None if gnss is None else gnss.sigma_m,
+                sbev,
+                None if gnss is None else np.array([gnss.x_m, gnss.y_m]),
+                None if gnss is None else gnss.sigma_m,
             )
+            if self.track_pool is None:
+                step, state.filter_bytes = step_bytes(rt.localizer, self.track, state.filter_bytes, inputs)
+            else:
+                t = time.perf_counter()
+                step, state.filter_bytes = self.track_pool.step(rt.recipe(), self.track, state.filter_bytes, inputs)
+                # waiting for a free worker process, and the trip there and back
+                timings["track_queue"] = (time.perf_counter() - t) * 1e3 - step.timings_ms["total"]
+            filt = LocalizationFilter.from_bytes(state.filter_bytes)
             out = self._frame_out(rt, session_id, meta.timestamp_s, filt, step, timings)
             state.frames += 1
             state.gated += int(out.gated)
             state.last_timestamp_s = meta.timestamp_s
-            state.filter_bytes = filt.to_bytes()
             if filt.initialised and self.settings.trail_length:
                 state.trail = (state.trail + [[meta.timestamp_s, *filt.x.tolist()]])[-self.settings.trail_length :]
             state.last = out.model_dump(exclude={"timings_ms"})

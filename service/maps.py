@@ -32,6 +32,7 @@ from sbev.localizer import Localizer
 from sbev.register import KeyframeCoarse
 from sbev.stereo import StereoConfig
 from service.errors import Conflict, Invalid, NotFound
+from service.track_pool import MapRecipe
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,12 @@ class MapRuntime:
     segmenter: object | None  # an OnnxSegmenter, or None for a map built on label images
     stereo: StereoConfig
     node_average: np.ndarray | None
+    fine_pose: str | None = None  # the store's override of the map's own (None: the map's)
+    keyframe_coarse: KeyframeCoarse = "each"
+
+    def recipe(self) -> MapRecipe:
+        """What a tracking worker process needs to open this version the same way."""
+        return MapRecipe(self.bundle.root, self.version, self.fine_pose, self.keyframe_coarse)
 
     @property
     def map_id(self) -> str:
@@ -72,7 +79,7 @@ def open_runtime(
         stereo = bundle.manifest.stereo_config()
     except (SbevError, ValueError) as exc:
         raise BundleError(f"{bundle.source}: probe inference failed ({exc})") from None
-    return MapRuntime(version, bundle, localizer, segmenter, stereo, bundle.node_average())
+    return MapRuntime(version, bundle, localizer, segmenter, stereo, bundle.node_average(), fine_pose, keyframe_coarse)
 
 
 class MapStore:

@@ -13,6 +13,15 @@ from sbev.register import KeyframeCoarse
 from service.errors import SettingsError
 
 
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, which a container's cpuset narrows; a CPU
+    quota, ``docker --cpus``, is not seen: set the worker counts there)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SBEV_", extra="forbid", frozen=True)
 
@@ -34,7 +43,13 @@ class Settings(BaseSettings):
     max_bundle_bytes: int = Field(1 << 30, gt=0, description="bundle upload limit")
     max_image_side_px: int = Field(4096, gt=0)
     max_image_pixels: int = Field(16_000_000, gt=0)
-    cpu_workers: int = Field(max(1, os.cpu_count() or 1), ge=1, description="threads for stereo/ONNX/FAISS work")
+    cpu_workers: int = Field(usable_cores(), ge=1, description="threads for stereo/ONNX/FAISS work")
+    track_processes: int = Field(
+        usable_cores(),
+        ge=0,
+        description="worker processes for S-BEV tracking steps, each with its own copy of the map (registration "
+        "holds the GIL between its numpy calls); 0: on the cpu_workers threads",
+    )
     max_in_flight: int = Field(64, ge=1, description="frames being worked on at once; more wait")
     trail_length: int = Field(100, ge=0, description="poses kept per session for the live page")
     grace_s: float = Field(5.0, ge=0, description="shutdown: time for requests in flight to finish")

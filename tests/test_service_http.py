@@ -70,6 +70,7 @@ def test_session_localizes_sbev_frames_on_the_route(http, tiny_sbevs, tiny_drive
     assert set(last) >= {"pose", "covariance", "node", "measurement", "gated", "map_version", "timings_ms"}
     assert last["map_version"] == 1 and np.array(last["covariance"]).shape == (3, 3)
     assert {"decode", "encode", "match_regress", "total"} <= set(last["timings_ms"])
+    assert last["timings_ms"]["track_queue"] >= 0.0  # the step ran in a tracking worker process (the default)
     meas = [a["measurement"] for a in answers]
     assert meas[-1]["direct"]  # a confident session registers straight from its prediction ...
     assert all((m["distance"] is None) == m["direct"] for m in meas)  # ... not retrieved, so no distance

@@ -155,6 +155,10 @@ def bench_service_cmd(
     sessions: Annotated[int, typer.Option(min=1, help="concurrent S-BEV sessions")] = 16,
     frames: Annotated[int, typer.Option(min=2, help="S-BEV frames per session")] = 60,
     stereo_frames: Annotated[int, typer.Option(min=2, help="stereo frames per session")] = 30,
+    track_processes: Annotated[
+        int | None,
+        typer.Option(min=0, help="the server's tracking worker processes (0: its threads; default: the server's)"),
+    ] = None,
 ) -> None:
     """A real server driven by concurrent sessions over HTTP and gRPC: frames/s, p50/p99 latency."""
     from client.bench import bench_service
@@ -166,7 +170,9 @@ def bench_service_cmd(
 
         map_path = map_path or demo_map(default_cache_dir(), "demo", 1000.0, 2)
         drive = drive or bench_drive(default_cache_dir(), max(frames, stereo_frames) + 1, 2)
-    result = bench_service(map_path, drive, sessions, frames, stereo_frames=stereo_frames)
+    result = bench_service(
+        map_path, drive, sessions, frames, stereo_frames=stereo_frames, track_processes=track_processes
+    )
     atomic_write_json(json_path, result)
     for r in result["scenarios"]:
         pace = f"at {r['rate_hz_per_session']:.0f} Hz" if r["rate_hz_per_session"] else "saturated"

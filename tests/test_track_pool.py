@@ -1,0 +1,78 @@
+"""Tracking steps in worker processes (service.track_pool) against the same steps in this process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from sbev.bundle import load_bundle
+from sbev.datasets import open_drive
+from sbev.errors import BevError
+from sbev.filter import LocalizationFilter
+from sbev.localizer import Localizer
+from sbev.tracking import TrackConfig
+from service.errors import Unavailable
+from service.track_pool import MapRecipe, StepInputs, TrackPool, step_bytes
+
+
+def _inputs(drive, sbevs: np.ndarray, n: int) -> list[StepInputs]:
+    speed, yaw, fixes = drive.sensor_rows()
+    out = []
+    for i in range(n):
+        xy, sigma = fixes.get(i, (None, None))
+        out.append(StepInputs(float(drive.timestamps_s[i]), float(speed[i]), float(yaw[i]), sbevs[i], xy, sigma))
+    return out
+
+
+@pytest.fixture(scope="module")
+def pool():
+    p = TrackPool(1)
+    yield p
+    p.close()
+
+
+def test_pool_steps_equal_in_process_steps(tiny_bundle, tiny_drive, tiny_sbevs, pool):
+    recipe = MapRecipe(tiny_bundle, 1, None, "each")
+    localizer = Localizer(load_bundle(tiny_bundle))
+    conf = TrackConfig()
+    here = there = LocalizationFilter().to_bytes()
+    steps = 0
+    for inputs in _inputs(open_drive(tiny_drive), tiny_sbevs, 12):
+        a, here = step_bytes(localizer, conf, here, inputs)
+        b, there = pool.step(recipe, conf, there, inputs)
+        assert there == here  # the filter's whole state, bit for bit
+        assert (a.measurement is None) == (b.measurement is None) and a.accepted == b.accepted
+        if a.measurement is not None:
+            steps += 1
+            assert a.measurement.node == b.measurement.node
+            np.testing.assert_array_equal(a.measurement.pose_map, b.measurement.pose_map)
+    assert steps > 0, "no frame was measured: the comparison says nothing"
+    assert LocalizationFilter.from_bytes(there).initialised
+
+
+def test_a_worker_error_arrives_as_the_core_error(tiny_bundle, pool):
+    recipe = MapRecipe(tiny_bundle, 1, None, "each")
+    bad = StepInputs(0.1, 1.0, 0.0, np.zeros((7, 7), np.uint8), None, None)
+    with pytest.raises(BevError, match="uint8 raster"):
+        pool.step(recipe, TrackConfig(), LocalizationFilter().to_bytes(), bad)
+
+
+def test_a_dead_worker_fails_its_frame_and_the_pool_starts_anew(tiny_bundle, tiny_drive, tiny_sbevs):
+    recipe = MapRecipe(tiny_bundle, 1, None, "each")
+    first = _inputs(open_drive(tiny_drive), tiny_sbevs, 1)[0]
+    p = TrackPool(1)
+    try:
+        (pid,) = p.warm(recipe)
+        os.kill(pid, signal.SIGKILL)
+        time.sleep(0.5)
+        with pytest.raises(Unavailable, match="worker process died"):
+            p.step(recipe, TrackConfig(), LocalizationFilter().to_bytes(), first)
+        step, state = p.step(recipe, TrackConfig(), LocalizationFilter().to_bytes(), first)  # a new worker
+        assert p.warm(recipe) != {pid}
+        assert LocalizationFilter.from_bytes(state).t_s == first.t_s
+    finally:
+        p.close()
