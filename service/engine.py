@@ -372,7 +372,10 @@ class Engine:
         if raster is None:
             raise Invalid("send an S-BEV, or a stereo pair with its calibration")
         t = time.perf_counter()
-        m = rt.localizer.localize(raster, self.track.vote_k)
+        if self.track_pool is None:
+            m = rt.localizer.localize(raster, self.track.vote_k)
+        else:
+            m = self.track_pool.localize(rt.recipe(), raster, self.track.vote_k)
         timings["match_regress"] = (time.perf_counter() - t) * 1e3
         cov = covariance_map_from_vehicle(
             m.pose_map[2], measurement_covariance(rt.localizer.covariance_vehicle, self.track.min_sigma)

@@ -1,5 +1,5 @@
-"""Tracking steps (``sbev.tracking.track_step``) in worker processes, each with its own copy of
-the map's localizer.
+"""Tracking steps (``sbev.tracking.track_step``) and session-less localizations in worker
+processes, each with its own copy of the map's localizer.
 
 Registration is numpy between many small calls, each taking the GIL back: two threads registering
 at once reach about 1.5 times one thread's rate, and under 16 sessions the threaded server answered
@@ -26,7 +26,7 @@ import numpy as np
 
 from sbev.bundle import load_bundle
 from sbev.filter import LocalizationFilter
-from sbev.localizer import Localizer
+from sbev.localizer import Localizer, Measurement
 from sbev.register import KeyframeCoarse
 from sbev.tracking import StepResult, TrackConfig, track_step
 from service.errors import Unavailable
@@ -124,6 +124,10 @@ def _step(recipe: MapRecipe, conf: TrackConfig, filter_bytes: bytes, inputs: Ste
     return step_bytes(_localizer(recipe), conf, filter_bytes, inputs)
 
 
+def _localize(recipe: MapRecipe, raster: np.ndarray, vote_k: int) -> Measurement:
+    return _localizer(recipe).localize(raster, vote_k)
+
+
 # -- in the server process ------------------------------------------------------------------------
 class TrackPool:
     """``processes`` spawned workers (never forked: the server runs gRPC and uvicorn threads). A
@@ -152,6 +156,10 @@ class TrackPool:
         self, recipe: MapRecipe, conf: TrackConfig, filter_bytes: bytes, inputs: StepInputs
     ) -> tuple[StepResult, bytes]:
         return self._call(_step, recipe, conf, filter_bytes, inputs)[0]
+
+    def localize(self, recipe: MapRecipe, raster: np.ndarray, vote_k: int) -> Measurement:
+        """``Localizer.localize`` (no session, no prior: the node step) in a worker."""
+        return self._call(_localize, recipe, raster, vote_k)[0]
 
     def _call(self, fn, *args, times: int = 1) -> list:
         executor = self._executor

@@ -54,6 +54,15 @@ def test_pool_steps_equal_in_process_steps(tiny_bundle, tiny_drive, tiny_sbevs, 
     assert LocalizationFilter.from_bytes(there).initialised
 
 
+def test_pool_localize_equals_in_process(tiny_bundle, tiny_sbevs, pool):
+    recipe = MapRecipe(tiny_bundle, 1, None, "each")
+    localizer = Localizer(load_bundle(tiny_bundle))
+    for raster in tiny_sbevs[10:30:10]:
+        a, b = localizer.localize(raster, 5), pool.localize(recipe, raster, 5)
+        assert a.node == b.node and a.candidates == b.candidates
+        np.testing.assert_array_equal(a.pose_map, b.pose_map)
+
+
 def test_a_worker_error_arrives_as_the_core_error(tiny_bundle, pool):
     recipe = MapRecipe(tiny_bundle, 1, None, "each")
     bad = StepInputs(0.1, 1.0, 0.0, np.zeros((7, 7), np.uint8), None, None)
