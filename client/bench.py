@@ -172,13 +172,13 @@ def bench_service(
     """S-BEV frames from ``sessions`` sessions at ``rate_hz`` each (the target case) and as fast as
     they are answered (the ceiling); stereo frames at ``rate_hz`` from one and two sessions. Every
     session drives ``drive_path`` (a drive of the map's world) from its start, with its odometry
-    and GNSS, so the server tracks it as it would a vehicle. ``track_processes`` None: the server's
-    default (``Settings.track_processes``)."""
-    from service.settings import Settings
+    and GNSS, so the server tracks it as it would a vehicle. ``workers`` and ``track_processes``
+    None: the server's defaults, one per usable core."""
+    from service.settings import usable_cores
 
-    workers = workers or max(1, os.cpu_count() or 1)
+    workers = workers or usable_cores()
     if track_processes is None:
-        track_processes = Settings.model_fields["track_processes"].default
+        track_processes = usable_cores()
     drive = open_drive(drive_path)
     local = LocalSbev(bundle, drive.rig)
     speed, yaw, _ = drive.sensor_rows()
