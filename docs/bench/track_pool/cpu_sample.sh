@@ -1,0 +1,13 @@
+#!/bin/bash
+# CPU ticks (utime, stime) of every process whose command line names sbev, once a second, for
+# the README's "Tracking in worker processes": ./cpu_sample.sh > samples.log during a benchmark
+while true; do
+  t=$(date +%s.%N)
+  for p in $(pgrep -f 'sbev'); do
+    [ -r /proc/$p/stat ] || continue
+    cmd=$(tr '\0' ' ' < /proc/$p/cmdline | cut -c1-60)
+    read -r u s <<< "$(awk '{print $14, $15}' /proc/$p/stat)"
+    echo "$t $p $u $s $cmd"
+  done
+  sleep 1
+done
