@@ -124,11 +124,22 @@ class KeyframeConfig(BaseModel):
     # the coarse pass runs on cells twice as large: of keyframes agreeing nearly alike there, the
     # best may be metres off (KITTI 00 fog on one map, Table II x MAE 0.33 -> 0.27 m with 0.9)
     relocalize_share: float = Field(
-        0.9,
+        0.7,
         gt=0.0,
         le=1.0,
         description="relocalizing, every keyframe whose coarse agreement is at least this share of the best's is "
-        "refined, and the best refined one is taken (1: the best coarse one)",
+        "refined, and of those whose refined agreement is too the best by relocalize_along_weight is taken "
+        "(1: the best coarse one)",
+    )
+    # Road, terrain and walls agree along a straight road wherever one stands: in snow a keyframe
+    # 16 m behind the vehicle outscored those beside it (1323 against 1182 cells) while the
+    # along_classes agreed 86 against 355 cells; KITTI 00 on one map, Table II x MAE snow 0.40 ->
+    # 0.16 m, fog 0.32 -> 0.23 m, other lane 0.54 -> 0.34 m with 0.7 and 2 (the README)
+    relocalize_along_weight: float = Field(
+        2.0,
+        ge=0.0,
+        description="relocalizing, the keyframe taken is that of the best agreement plus this many times the "
+        "agreement of search.along_classes alone at its pose (0: all classes alike)",
     )
     max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
     max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
@@ -685,7 +696,7 @@ class Registrar:
         turned = _move(self._along_bits[query], self.spec, theta)
         if cv2.countNonZero(turned) < self.ALONG_MIN_CELLS:
             return r
-        m, n = self.spec.m_per_px, self.spec.size_px
+        m = self.spec.m_per_px
         hx = self.conf.search_x_m if half is None else min(half[0], self.conf.search_x_m)
         centre = -guess[0] / m  # translation t shows as a shift of -t / m_per_px
         near = self.conf.along_window_m / m
@@ -695,15 +706,35 @@ class Registrar:
             return r
         across = int(round(col))
         border = int(max(abs(shifts[0]), abs(shifts[-1]), abs(across)))
-        ref = np.zeros((n + 2 * border,) * 2, np.uint8)  # cells moved off the raster see nothing
-        ref[border : border + n, border : border + n] = self._along_bits[self._references[node]]
         rc = np.stack([shifts, np.full(len(shifts), across)], axis=1)
-        profile = _agreement(ref, border, turned, rc, self.conf.mismatch_weight)
+        profile = _agreement(self._along_reference(node, border), border, turned, rc, self.conf.mismatch_weight)
         k = int(np.argmax(profile))
         if profile[k] <= 0:  # nothing of them agrees anywhere in the window
             return r
         frac = _vertex(*profile[k - 1 : k + 2]) if 0 < k < len(profile) - 1 else 0.0
         return float(shifts[k] + frac)
+
+    def _along_reference(self, node: int, border: int) -> np.ndarray:
+        """``node``'s reference as ``_bits`` of ``along_classes`` inside a zero border of
+        ``border`` cells (cells moved off the raster see nothing), for ``_agreement``."""
+        n = self.spec.size_px
+        ref = np.zeros((n + 2 * border,) * 2, np.uint8)
+        ref[border : border + n, border : border + n] = self._along_bits[self._references[node]]
+        return ref
+
+    def along_agreement(self, query: np.ndarray, node: int, pose_rel: np.ndarray) -> float:
+        """Agreement (cells, as ``_agreement`` counts) of ``query``'s ``along_classes`` with
+        ``node``'s at ``pose_rel`` (x m, y m, heading rad in the node's frame; the shift rounded to
+        whole cells); 0 without ``along_classes``."""
+        if self._along_bits is None:
+            return 0.0
+        m = self.spec.m_per_px
+        turned = _move(self._along_bits[query], self.spec, float(pose_rel[2]))
+        # translation t (m) shows as a shift of -t / m_per_px
+        shift = np.array([[int(round(-pose_rel[0] / m)), int(round(-pose_rel[1] / m))]])
+        border = max(1, int(np.abs(shift).max()))
+        reference = self._along_reference(node, border)
+        return float(_agreement(reference, border, turned, shift, self.conf.mismatch_weight)[0])
 
 
 class KeyframeFit(NamedTuple):
@@ -814,9 +845,14 @@ class KeyframeRefiner:
             return np.full(3, np.nan), float("nan")
         ids = np.asarray(ids)
         windows = [self._relocalize_window] * len(ids)
-        j, r = self._registrar.register_close(
+        found = self._registrar.register_close(
             raster, ids, np.zeros((len(ids), 3)), windows, self.conf.relocalize_share
-        )[0]
+        )
+        w = self.conf.relocalize_along_weight
+        if w > 0 and len(found) > 1:
+            along = [self._registrar.along_agreement(raster, int(ids[j]), r.pose_rel) for j, r in found]
+            found = [found[int(np.argmax([r.score + w * a for (_, r), a in zip(found, along, strict=True)]))]]
+        j, r = found[0]
         pose, score = se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
         # the keyframe that agreed best may stand metres from the vehicle, and alone: the near step
         # fuses the nearest ones (KITTI 00 on one map, Table II x MAE fog 0.44 -> 0.36 m, rain 0.21 -> 0.15)

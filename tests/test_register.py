@@ -438,3 +438,41 @@ def test_the_correlation_and_the_cell_count_agree_with_a_brute_force_count():
     assert coarse.shape == (groups, n // 2, n // 2)
     occupied = (ref > 0).reshape(n // 2, 2, n // 2, 2).mean(axis=(1, 3))
     np.testing.assert_allclose(coarse.sum(axis=0), occupied, atol=1e-6)
+
+
+def test_relocalization_weighs_the_classes_that_say_where_along_the_road_one_stands():
+    # two keyframes 12 m apart see the same straight road. The one the query was seen from saw its
+    # posts but none of its buildings; the other saw the buildings, and posts elsewhere. Over all
+    # classes the other agrees more (the buildings' 72 cells against the posts' 36); the posts,
+    # one of along_classes, say which one the query stands beside
+    ids = {n: i for i, n in enumerate(NAMES)}
+    n = SPEC.size_px
+    road = np.zeros((n, n), np.uint8)
+    road[:, 54:74] = ids["road"]
+    road[:, 48:54] = road[:, 74:80] = ids["sidewalk"]
+
+    def with_posts(a: np.ndarray, first_row: int) -> np.ndarray:
+        a = a.copy()
+        for r in range(first_row, n - 2, 15):
+            a[r : r + 2, 46:48] = ids["pole"]
+        return a
+
+    buildings = road.copy()
+    buildings[30:36, 20:26] = buildings[80:86, 100:106] = ids["building"]
+    query = with_posts(buildings, 5)
+    beside, elsewhere = with_posts(road, 5), with_posts(buildings, 12)
+    poses_map = np.array([[10.0, 3.0, 0.2], [10.0 + 12.0 * np.cos(0.2), 3.0 + 12.0 * np.sin(0.2), 0.2]])
+    rasters = np.stack([beside, elsewhere])
+
+    def relocalized(weight: float) -> np.ndarray:
+        conf = KeyframeConfig(relocalize_along_weight=weight, max_distance_m=3.0)
+        return KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0).relocalize(
+            query, np.arange(2)
+        )[0]
+
+    assert np.hypot(*(relocalized(0.0)[:2] - poses_map[1, :2])) < 0.5  # all classes alike: the buildings win
+    pose = relocalized(KeyframeConfig().relocalize_along_weight)
+    assert np.hypot(*(pose[:2] - poses_map[0, :2])) < 0.5
+    refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig())
+    along = [refiner._registrar.along_agreement(query, k, np.zeros(3)) for k in range(2)]
+    assert along == [36.0, 0.0]  # the posts: 9 of them agree, 2 x 2 cells each; elsewhere none meet
