@@ -141,6 +141,12 @@ class KeyframeConfig(BaseModel):
         description="relocalizing, the keyframe taken is that of the best agreement plus this many times the "
         "agreement of search.along_classes alone at its pose (0: all classes alike)",
     )
+    # the other lane's vehicle stands a lane (3.5 m) aside of every keyframe: within 1 m across it
+    # was registered a metre short (KITTI 00 on one map, other lane Table II y MAE 0.52 -> 0.14 m, the
+    # README); 3.5 m keeps the near step's DFT size on 0.2 m cells (the coarse pass's pad)
+    relocalize_y_m: float = Field(
+        3.5, gt=0.0, description="relocalizing, the half-window across each keyframe (the near step keeps search's)"
+    )
     max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
     max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
     cache_size: int = Field(64, ge=0, description="keyframe spectra kept (least recently used go)")
@@ -764,10 +770,20 @@ class KeyframeRefiner:
         # at its heading (their coarse pass is most of a tracked frame's time: 17 -> 12 ms a frame
         # on KITTI 00, raw lateral error +3 mm; the README's service section)
         self.coarse = coarse
-        # headings reach the node step's window when relocalizing; the near step passes its own
-        search = conf.search.model_copy(update={"search_deg": max(conf.search.search_deg, relocalize_deg)})
+        # headings reach the node step's window when relocalizing, and offsets across relocalize_y_m;
+        # the near step passes its own window
+        search = conf.search.model_copy(
+            update={
+                "search_deg": max(conf.search.search_deg, relocalize_deg),
+                "search_y_m": max(conf.search.search_y_m, conf.relocalize_y_m),
+            }
+        )
         self._near_window = (conf.search.search_x_m, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
-        self._relocalize_window = (conf.search.search_x_m, conf.search.search_y_m, float(np.deg2rad(relocalize_deg)))
+        self._relocalize_window = (
+            conf.search.search_x_m,
+            max(conf.search.search_y_m, conf.relocalize_y_m),
+            float(np.deg2rad(relocalize_deg)),
+        )
         self._registrar = Registrar(rasters, spec, class_names, search, cache_size=conf.cache_size)
 
     def near(self, pose_map: np.ndarray) -> np.ndarray:

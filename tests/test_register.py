@@ -476,3 +476,26 @@ def test_relocalization_weighs_the_classes_that_say_where_along_the_road_one_sta
     refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig())
     along = [refiner._registrar.along_agreement(query, k, np.zeros(3)) for k in range(2)]
     assert along == [36.0, 0.0]  # the posts: 9 of them agree, 2 x 2 cells each; elsewhere none meet
+
+
+def test_relocalization_reaches_a_vehicle_a_lane_aside_of_the_keyframes():
+    # the map's vehicle drove one lane, the query's the next, 3 m across: beyond the near step's
+    # window across a keyframe (0.5 m here, run after relocalizing too), within relocalize_y_m's
+    near = RegisterConfig(search_x_m=1.5, search_y_m=0.5, search_deg=1.5)
+    ref = street(11)
+    along = np.array([[3.0 * k, 0.0, 0.0] for k in range(3)])
+    rasters = np.stack([seen_from(ref, p) for p in along])
+    poses_map = np.array([se2_compose(np.array([-5.0, 1.0, -0.3]), p) for p in along])
+    truth_rel = np.array([3.4, 3.0, np.deg2rad(1.0)])  # in keyframe 0's frame
+    truth = se2_compose(poses_map[0], truth_rel)
+    query = seen_from(ref, truth_rel)
+
+    def error_m(conf: KeyframeConfig) -> float:
+        pose = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0).relocalize(
+            query, np.arange(3)
+        )[0]
+        return float(np.hypot(*(pose[:2] - truth[:2])))
+
+    assert KeyframeConfig().relocalize_y_m >= 3.0
+    assert error_m(KeyframeConfig(search=near)) < 0.3
+    assert error_m(KeyframeConfig(search=near, relocalize_y_m=0.5)) > 0.5
