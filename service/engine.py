@@ -34,20 +34,11 @@ from service.metrics import Metrics
 from service.schemas import FrameMeta, FrameOut, MeasurementOut, Pose, SessionCreate, SessionOut
 from service.sessions import SessionState, SessionStore, key_hash, new_session_id
 from service.settings import Settings
+from service.threads import configure_threads
 from service.track_pool import StepInputs, TrackPool, step_bytes
 
 _CAS_ATTEMPTS = 16
 _LAST_SBEVS_KEPT = 256  # sessions whose latest S-BEV the live page can show
-
-
-def configure_threads() -> None:
-    """One thread per call inside OpenCV, onnxruntime (set per session) and FAISS: the engine's
-    pool runs calls side by side, and nested thread pools would only fight over the cores."""
-    import cv2
-    import faiss
-
-    cv2.setNumThreads(1)
-    faiss.omp_set_num_threads(1)
 
 
 @dataclass(frozen=True)

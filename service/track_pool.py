@@ -30,6 +30,7 @@ from sbev.localizer import Localizer, Measurement
 from sbev.register import KeyframeCoarse
 from sbev.tracking import StepResult, TrackConfig, track_step
 from service.errors import Unavailable
+from service.threads import configure_threads
 
 _LOCALIZERS_KEPT = 2  # per worker: the active map version and the one before (frames in flight)
 _PARENT_POLL_S = 1.0
@@ -84,8 +85,6 @@ def _init_worker(parent_pid: int) -> None:
     # the server process owns shutdown: a terminal's Ctrl-C reaches the whole process group, and a
     # worker that died of it would break the pool under the frames still draining
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from service.engine import configure_threads
-
     configure_threads()
     threading.Thread(target=_exit_with, args=(parent_pid,), daemon=True, name="sbev-parent-watch").start()
 
