@@ -1,0 +1,137 @@
+"""Table II's relocalization, candidate by candidate (the diagnostic behind the README's
+relocalization figures; not part of the package).
+
+    python docs/eval/relocalize/candidates.py collect BUNDLE DRIVE EVERY OUT.npy [--relocalize-y M] [--cache DIR]
+    python docs/eval/relocalize/candidates.py select BUNDLE OUT.npy [OUT.npy ...]
+    python docs/eval/relocalize/candidates.py window BUNDLE DRIVE EVERY Y [Y ...] [--cache DIR]
+
+``collect`` registers every ``EVERY``-th frame of a drive against each keyframe of its true node,
+from the keyframe's own pose (as ``KeyframeRefiner.relocalize`` does), and keeps per candidate the
+refined agreement, the ``along_classes`` agreement at its pose and the near step's pose from it.
+``select`` prints Table II (x, y m, heading deg MAE) for rules "refined agreement within SHARE of
+the best, the best of agreement + WEIGHT x along agreement", over a grid. The share is applied to
+the refined agreements only (``relocalize`` applies it to the coarse ones first). ``window``
+prints Table II on every ``EVERY``-th frame as ``sbev eval`` computes it, for each ``relocalize_y_m``
+``Y`` (the map's other keyframe settings, share 0.7 and weight 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from sbev.bundle import load_bundle
+from sbev.datasets.drive import open_drive
+from sbev.evaluation.cache import bundle_sbevs
+from sbev.evaluation.metrics import fine_errors
+from sbev.geometry import angle_diff, se2_compose, se2_relative
+from sbev.localizer import Localizer
+from sbev.register import KeyframeRefiner
+from sbev.topo import TopoConfig, TopoMap
+
+GRID = [(0.9, 0.0), (0.9, 1.0), (0.9, 2.0), (0.8, 2.0), (0.7, 2.0), (0.7, 3.0), (0.6, 2.0)]
+
+
+def collect(args: argparse.Namespace) -> None:
+    bundle = load_bundle(args.bundle)
+    drive = open_drive(args.drive)
+    rasters, _ = bundle_sbevs(args.cache, args.drive, bundle, (), "ins", False)
+    m = bundle.manifest
+    loc = Localizer(bundle)
+    conf = m.fine_pose.keyframes.model_copy(update={"relocalize_share": 0.0})
+    if args.relocalize_y is not None:
+        conf = conf.model_copy(update={"relocalize_y_m": args.relocalize_y})
+    refiner = KeyframeRefiner(*bundle.keyframes(), loc.spec, m.class_names, conf, m.fine_pose.search.search_deg)
+    registrar = refiner._registrar
+    truth = drive.poses_map
+    true_node = TopoMap(bundle.nodes_map, TopoConfig(**m.topo)).assign(truth).node
+    rows = []
+    for f in range(0, len(drive), args.every):
+        ids = loc._keyframes_of_node[int(true_node[f])]
+        if not len(ids):
+            continue
+        window = [refiner._relocalize_window] * len(ids)
+        for j, r in registrar.register_close(rasters[f], ids, np.zeros((len(ids), 3)), window, 0.0):
+            pose = se2_compose(refiner.poses_map[ids[j]], r.pose_rel)
+            near = refiner.register(rasters[f][None], pose[None])
+            if np.isfinite(near.scores[0]):
+                pose = near.poses_map[0]
+            along = registrar.along_agreement(rasters[f], int(ids[j]), r.pose_rel)
+            rows.append([f, true_node[f], ids[j], r.score, along, *pose, *truth[f]])
+    np.save(args.out, np.array(rows))
+    print(f"{args.out}: {len(rows)} candidates")
+
+
+def table2(rows: np.ndarray, nodes_map: np.ndarray, share: float, weight: float) -> np.ndarray:
+    errors = []
+    for f in np.unique(rows[:, 0]):
+        r = rows[rows[:, 0] == f]
+        top = r[:, 3].max()
+        r = r[r[:, 3] >= share * top] if top > 0 else r[r[:, 3] == top]
+        best = r[int(np.argmax(r[:, 3] + weight * r[:, 4]))]
+        node, est, truth = nodes_map[int(best[1])], best[5:8], best[8:11]
+        e = se2_relative(node, est) - se2_relative(node, truth)
+        e[2] = np.rad2deg(angle_diff(est[2], truth[2]))
+        errors.append(np.abs(e))
+    return np.mean(errors, axis=0)
+
+
+def select(args: argparse.Namespace) -> None:
+    nodes_map = load_bundle(args.bundle).nodes_map
+    data = {p.stem: np.load(p) for p in args.files}
+    for share, weight in GRID:
+        cells = [
+            f"{name} " + " / ".join(f"{v:.3f}" for v in table2(d, nodes_map, share, weight)) for name, d in data.items()
+        ]
+        print(f"share {share} weight {weight}: " + "  ".join(cells))
+
+
+def window(args: argparse.Namespace) -> None:
+    bundle = load_bundle(args.bundle)
+    drive = open_drive(args.drive)
+    rasters, _ = bundle_sbevs(args.cache, args.drive, bundle, (), "ins", False)
+    m = bundle.manifest
+    truth = drive.poses_map
+    true_node = TopoMap(bundle.nodes_map, TopoConfig(**m.topo)).assign(truth).node
+    at = np.arange(0, len(drive), args.every)
+    truth_rel = se2_relative(bundle.nodes_map[true_node[at]], truth[at])
+    for y in args.y:
+        loc = Localizer(bundle)
+        update = {"relocalize_y_m": y, "relocalize_share": 0.7, "relocalize_along_weight": 2.0}
+        conf = m.fine_pose.keyframes.model_copy(update=update)
+        loc.refiner = KeyframeRefiner(*bundle.keyframes(), loc.spec, m.class_names, conf, m.fine_pose.search.search_deg)
+        fine = loc.fine_given_node(true_node[at], loc.encode(rasters[at]), rasters[at])
+        e = fine_errors(fine, truth_rel)
+        print(
+            f"relocalize_y_m {y:g}: x {e['mae_x_m']:.3f} y {e['mae_y_m']:.3f} theta {e['mae_theta_deg']:.3f}",
+            flush=True,
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("collect")
+    c.add_argument("bundle", type=Path)
+    c.add_argument("drive", type=Path)
+    c.add_argument("every", type=int)
+    c.add_argument("out", type=Path)
+    c.add_argument("--relocalize-y", type=float, default=None, help="relocalize_y_m instead of the map's")
+    c.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
+    s = sub.add_parser("select")
+    s.add_argument("bundle", type=Path)
+    s.add_argument("files", type=Path, nargs="+")
+    w = sub.add_parser("window")
+    w.add_argument("bundle", type=Path)
+    w.add_argument("drive", type=Path)
+    w.add_argument("every", type=int)
+    w.add_argument("y", type=float, nargs="+")
+    w.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
+    args = ap.parse_args()
+    {"collect": collect, "select": select, "window": window}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
