@@ -779,11 +779,7 @@ class KeyframeRefiner:
             }
         )
         self._near_window = (conf.search.search_x_m, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
-        self._relocalize_window = (
-            conf.search.search_x_m,
-            max(conf.search.search_y_m, conf.relocalize_y_m),
-            float(np.deg2rad(relocalize_deg)),
-        )
+        self._relocalize_window = (search.search_x_m, search.search_y_m, float(np.deg2rad(relocalize_deg)))
         self._registrar = Registrar(rasters, spec, class_names, search, cache_size=conf.cache_size)
 
     def near(self, pose_map: np.ndarray) -> np.ndarray:
@@ -866,8 +862,8 @@ class KeyframeRefiner:
         )
         w = self.conf.relocalize_along_weight
         if w > 0 and len(found) > 1:
-            along = [self._registrar.along_agreement(raster, int(ids[j]), r.pose_rel) for j, r in found]
-            found = [found[int(np.argmax([r.score + w * a for (_, r), a in zip(found, along, strict=True)]))]]
+            totals = [r.score + w * self._registrar.along_agreement(raster, int(ids[j]), r.pose_rel) for j, r in found]
+            found = [found[int(np.argmax(totals))]]
         j, r = found[0]
         pose, score = se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
         # the keyframe that agreed best may stand metres from the vehicle, and alone: the near step
