@@ -14,17 +14,13 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from candidates import load_test, relocalizing  # this folder's: the script's directory is on sys.path
 
-from sbev.bundle import load_bundle
-from sbev.datasets.drive import open_drive
-from sbev.evaluation.cache import bundle_sbevs
 from sbev.evaluation.metrics import fine_errors
 from sbev.evaluation.replay import replay
 from sbev.evaluation.runner import _metrics
 from sbev.geometry import se2_relative
-from sbev.localizer import Localizer
-from sbev.register import KeyframeConfig, KeyframeRefiner
-from sbev.topo import TopoConfig, TopoMap
+from sbev.register import KeyframeConfig
 from sbev.tracking import TrackConfig
 
 DEFAULTS = KeyframeConfig()
@@ -41,22 +37,13 @@ def main() -> None:
     ap.add_argument("drives", type=Path, nargs="+")
     ap.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
     args = ap.parse_args()
-    bundle = load_bundle(args.bundle)
-    m = bundle.manifest
-    topo = TopoMap(bundle.nodes_map, TopoConfig(**m.topo))
     for path in args.drives:
-        drive = open_drive(path)
-        rasters, _ = bundle_sbevs(args.cache, path, bundle, (), "ins", False)
+        bundle, drive, rasters, true_node = load_test(args.bundle, path, args.cache)
         truth = drive.poses_map
-        true_node = topo.assign(truth).node
         every, sampled = np.arange(len(drive)), np.arange(0, len(drive), args.every)
         truth_rel = se2_relative(bundle.nodes_map[true_node[sampled]], truth[sampled])
         for name, update in SETTINGS.items():
-            loc = Localizer(bundle)
-            conf = m.fine_pose.keyframes.model_copy(update=update)
-            loc.refiner = KeyframeRefiner(
-                *bundle.keyframes(), loc.spec, m.class_names, conf, relocalize_deg=m.fine_pose.search.search_deg
-            )
+            loc = relocalizing(bundle, update)
             tracked = _metrics(truth, true_node, replay(loc, drive, TrackConfig(), rasters=rasters), every)
             emb = loc.encode(rasters[sampled])
             table2 = fine_errors(loc.fine_given_node(true_node[sampled], emb, rasters[sampled]), truth_rel)

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sbev.bundle import load_bundle
-from sbev.datasets.drive import open_drive
+from sbev.bundle import Bundle, load_bundle
+from sbev.datasets.drive import Drive, open_drive
 from sbev.evaluation.cache import bundle_sbevs
 from sbev.evaluation.metrics import fine_errors
 from sbev.geometry import angle_diff, se2_compose, se2_relative
@@ -34,19 +34,33 @@ from sbev.topo import TopoConfig, TopoMap
 GRID = [(0.9, 0.0), (0.9, 1.0), (0.9, 2.0), (0.8, 2.0), (0.7, 2.0), (0.7, 3.0), (0.6, 2.0)]
 
 
-def collect(args: argparse.Namespace) -> None:
-    bundle = load_bundle(args.bundle)
-    drive = open_drive(args.drive)
-    rasters, _ = bundle_sbevs(args.cache, args.drive, bundle, (), "ins", False)
-    m = bundle.manifest
+def load_test(bundle_path: Path, drive_path: Path, cache: Path) -> tuple[Bundle, Drive, np.ndarray, np.ndarray]:
+    """The map, the drive, its S-BEVs (the eval's cache) and each frame's true node."""
+    bundle = load_bundle(bundle_path)
+    drive = open_drive(drive_path)
+    rasters, _ = bundle_sbevs(cache, drive_path, bundle, (), "ins", False)
+    true_node = TopoMap(bundle.nodes_map, TopoConfig(**bundle.manifest.topo)).assign(drive.poses_map).node
+    return bundle, drive, rasters, true_node
+
+
+def relocalizing(bundle: Bundle, update: dict) -> Localizer:
+    """The map's localizer with its keyframe settings updated (``KeyframeConfig`` fields)."""
     loc = Localizer(bundle)
-    conf = m.fine_pose.keyframes.model_copy(update={"relocalize_share": 0.0})
+    m = bundle.manifest
+    conf = m.fine_pose.keyframes.model_copy(update=update)
+    loc.refiner = KeyframeRefiner(*bundle.keyframes(), loc.spec, m.class_names, conf, m.fine_pose.search.search_deg)
+    return loc
+
+
+def collect(args: argparse.Namespace) -> None:
+    bundle, drive, rasters, true_node = load_test(args.bundle, args.drive, args.cache)
+    update = {"relocalize_share": 0.0}
     if args.relocalize_y is not None:
-        conf = conf.model_copy(update={"relocalize_y_m": args.relocalize_y})
-    refiner = KeyframeRefiner(*bundle.keyframes(), loc.spec, m.class_names, conf, m.fine_pose.search.search_deg)
+        update["relocalize_y_m"] = args.relocalize_y
+    loc = relocalizing(bundle, update)
+    refiner = loc.refiner
     registrar = refiner._registrar
     truth = drive.poses_map
-    true_node = TopoMap(bundle.nodes_map, TopoConfig(**m.topo)).assign(truth).node
     rows = []
     for f in range(0, len(drive), args.every):
         ids = loc._keyframes_of_node[int(true_node[f])]
@@ -89,19 +103,12 @@ def select(args: argparse.Namespace) -> None:
 
 
 def window(args: argparse.Namespace) -> None:
-    bundle = load_bundle(args.bundle)
-    drive = open_drive(args.drive)
-    rasters, _ = bundle_sbevs(args.cache, args.drive, bundle, (), "ins", False)
-    m = bundle.manifest
+    bundle, drive, rasters, true_node = load_test(args.bundle, args.drive, args.cache)
     truth = drive.poses_map
-    true_node = TopoMap(bundle.nodes_map, TopoConfig(**m.topo)).assign(truth).node
     at = np.arange(0, len(drive), args.every)
     truth_rel = se2_relative(bundle.nodes_map[true_node[at]], truth[at])
     for y in args.y:
-        loc = Localizer(bundle)
-        update = {"relocalize_y_m": y, "relocalize_share": 0.7, "relocalize_along_weight": 2.0}
-        conf = m.fine_pose.keyframes.model_copy(update=update)
-        loc.refiner = KeyframeRefiner(*bundle.keyframes(), loc.spec, m.class_names, conf, m.fine_pose.search.search_deg)
+        loc = relocalizing(bundle, {"relocalize_y_m": y, "relocalize_share": 0.7, "relocalize_along_weight": 2.0})
         fine = loc.fine_given_node(true_node[at], loc.encode(rasters[at]), rasters[at])
         e = fine_errors(fine, truth_rel)
         print(
