@@ -147,6 +147,27 @@ class KeyframeConfig(BaseModel):
     relocalize_y_m: float = Field(
         3.5, gt=0.0, description="relocalizing, the half-window across each keyframe (the near step keeps search's)"
     )
+    # In fog and snow the segmenter labels whole regions another class than the map's (vegetation as
+    # building); counted against, they drew the relocalized pose metres off. Counting them less
+    # everywhere cost the other lane what it gained in fog (KITTI 00 on one map, Table II x MAE fog
+    # 0.24 -> 0.14 m, other lane 0.13 -> 0.20 m with 0.5; tracking with it, the highway's node
+    # accuracy fell 99.1 -> 98.4 %), so only a relocalization that disagrees widely runs again with it
+    relocalize_mismatch_weight: float = Field(
+        0.5,
+        ge=0.0,
+        description="relocalizing, where the pose found disagrees too much (relocalize_disagreement), the "
+        "relocalization runs again with this mismatch_weight, and its pose is taken",
+    )
+    # the share of the cells the query and its nearest keyframe both fill whose groups differ, at the
+    # relocalized pose: KITTI 00 on one map, median 0.14 in morning, 0.16 in the other lane, 0.22 in
+    # fog, 0.25 in snow; frames above 0.3 erred 0.2-1.5 m along (the README)
+    relocalize_disagreement: float = Field(
+        0.25,
+        gt=0.0,
+        le=1.0,
+        description="relocalizing, a pose that disagrees with its nearest keyframe on more than this share of the "
+        "cells both fill is relocalized again with relocalize_mismatch_weight (1: never)",
+    )
     max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
     max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
     cache_size: int = Field(64, ge=0, description="keyframe spectra kept (least recently used go)")
@@ -734,13 +755,27 @@ class Registrar:
         whole cells); 0 without ``along_classes``."""
         if self._along_bits is None:
             return 0.0
+        reference = self._along_bits[self._references[node]]
+        return self._agreement_at(self._along_bits[query], reference, pose_rel, self.conf.mismatch_weight)
+
+    def disagreement(self, query: np.ndarray, node: int, pose_rel: np.ndarray) -> float:
+        """Share of the cells that ``query`` at ``pose_rel`` (as ``along_agreement``) and ``node``'s
+        reference both fill whose class groups differ (0 where none are filled by both)."""
+        q, reference = self._bits_lut[query], self._bits_lut[self._references[node]]
+        agree = self._agreement_at(q, reference, pose_rel, 0.0)
+        both = 2.0 * agree - self._agreement_at(q, reference, pose_rel, 1.0)  # weight 1: agree - (both - agree)
+        return (both - agree) / both if both > 0 else 0.0
+
+    def _agreement_at(
+        self, query_bits: np.ndarray, reference_bits: np.ndarray, pose_rel: np.ndarray, weight: float
+    ) -> float:
+        """``_agreement`` of two rasters of ``_bits`` at one pose (the shift rounded to whole cells)."""
         m = self.spec.m_per_px
-        turned = _move(self._along_bits[query], self.spec, float(pose_rel[2]))
+        turned = _move(query_bits, self.spec, float(pose_rel[2]))
         # translation t (m) shows as a shift of -t / m_per_px
         shift = np.array([[int(round(-pose_rel[0] / m)), int(round(-pose_rel[1] / m))]])
         border = max(1, int(np.abs(shift).max()))
-        reference = self._along_reference(node, border)
-        return float(_agreement(reference, border, turned, shift, self.conf.mismatch_weight)[0])
+        return float(_agreement(np.pad(reference_bits, border), border, turned, shift, weight)[0])
 
 
 class KeyframeFit(NamedTuple):
@@ -781,6 +816,13 @@ class KeyframeRefiner:
         self._near_window = (conf.search.search_x_m, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
         self._relocalize_window = (search.search_x_m, search.search_y_m, float(np.deg2rad(relocalize_deg)))
         self._registrar = Registrar(rasters, spec, class_names, search, cache_size=conf.cache_size)
+        # the second relocalization's (relocalize_disagreement); None where it would be the same
+        robust = search.model_copy(update={"mismatch_weight": conf.relocalize_mismatch_weight})
+        self._robust = (
+            Registrar(rasters, spec, class_names, robust, cache_size=conf.cache_size)
+            if robust != search and conf.relocalize_disagreement < 1.0
+            else None
+        )
 
     def near(self, pose_map: np.ndarray) -> np.ndarray:
         """Ids of the candidate keyframes for a vehicle at ``pose_map``, nearest first (with
@@ -809,6 +851,16 @@ class KeyframeRefiner:
         within ``fuse_share`` of the best (see ``KeyframeConfig``); score and spread are the best's.
         ``climb``: the guesses are within a few cells of the truth (a confident tracker's), and the
         registration climbs from them instead of searching the window (``Registrar.register_close``)."""
+        return self._register(rasters, poses_map, half_windows, climb, self._registrar)
+
+    def _register(
+        self,
+        rasters: np.ndarray,
+        poses_map: np.ndarray,
+        half_windows: np.ndarray | None,
+        climb: bool,
+        registrar: Registrar,
+    ) -> KeyframeFit:
         out = np.full((len(rasters), 3), np.nan)
         scores, spreads = np.full(len(rasters), np.nan), np.full(len(rasters), np.nan)
         wins = self._windows(half_windows, len(rasters))
@@ -819,7 +871,7 @@ class KeyframeRefiner:
                 kf = self.poses_map[ids]
                 rel, win = se2_relative(kf, pose[None]), [wins[i]] * len(ids)
                 first = angle_diff(kf[0, 2], kf[:, 2]) if self.coarse == "nearest" else None  # unused by a climb
-                close = self._registrar.register_close(raster, ids, rel, win, share, first, climb)
+                close = registrar.register_close(raster, ids, rel, win, share, first, climb)
                 found = np.array([se2_compose(kf[j], r.pose_rel) for j, r in close])
                 # more than one only where all agree positively (register_close): weights > 0
                 agree = [r.score for _, r in close] if len(close) > 1 else [1.0]
@@ -851,27 +903,41 @@ class KeyframeRefiner:
         """Without a prior worth trusting: ``raster`` registered against each keyframe in ``ids``
         (a node's), from the keyframe's own pose, within the near step's translation window and
         the ``relocalize_deg`` heading window; the best refined agreement of those within
-        ``relocalize_share`` wins, and the near step (``register``) runs from its pose. Pose (3,)
-        in the map frame and its score; NaN where ``ids`` is empty."""
+        ``relocalize_share`` wins, and the near step (``register``) runs from its pose. Where that
+        pose disagrees with its nearest keyframe on more than ``relocalize_disagreement`` of the
+        cells both fill, all of it runs again with ``relocalize_mismatch_weight``, and its pose is
+        taken. Pose (3,) in the map frame and its score; NaN where ``ids`` is empty."""
         if not len(ids):
             return np.full(3, np.nan), float("nan")
-        ids = np.asarray(ids)
+        pose, score = self._relocalize(raster, np.asarray(ids), self._registrar)
+        if self._robust is not None and self.disagreement(raster, pose) > self.conf.relocalize_disagreement:
+            pose, score = self._relocalize(raster, np.asarray(ids), self._robust)
+        return pose, score
+
+    def _relocalize(self, raster: np.ndarray, ids: np.ndarray, registrar: Registrar) -> tuple[np.ndarray, float]:
         windows = [self._relocalize_window] * len(ids)
-        found = self._registrar.register_close(
-            raster, ids, np.zeros((len(ids), 3)), windows, self.conf.relocalize_share
-        )
+        found = registrar.register_close(raster, ids, np.zeros((len(ids), 3)), windows, self.conf.relocalize_share)
         w = self.conf.relocalize_along_weight
         if w > 0 and len(found) > 1:
-            totals = [r.score + w * self._registrar.along_agreement(raster, int(ids[j]), r.pose_rel) for j, r in found]
+            totals = [r.score + w * registrar.along_agreement(raster, int(ids[j]), r.pose_rel) for j, r in found]
             found = [found[int(np.argmax(totals))]]
         j, r = found[0]
         pose, score = se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
         # the keyframe that agreed best may stand metres from the vehicle, and alone: the near step
         # fuses the nearest ones (KITTI 00 on one map, Table II x MAE fog 0.44 -> 0.36 m, rain 0.21 -> 0.15)
-        near = self.register(raster[None], pose[None])
+        near = self._register(raster[None], pose[None], None, False, registrar)
         if np.isfinite(near.scores[0]):
             pose, score = near.poses_map[0], float(near.scores[0])
         return pose, score
+
+    def disagreement(self, raster: np.ndarray, pose_map: np.ndarray) -> float:
+        """``Registrar.disagreement`` of ``raster`` at ``pose_map`` with the keyframe nearest it (0
+        where none is near)."""
+        ids = self.near(pose_map)
+        if not len(ids):
+            return 0.0
+        j = int(ids[0])
+        return self._registrar.disagreement(raster, j, se2_relative(self.poses_map[j][None], pose_map[None])[0])
 
     def refine(self, rasters: np.ndarray, poses_map: np.ndarray) -> np.ndarray:
         """Poses (N, 3) in the map frame, each registered against its nearest keyframes from

@@ -499,3 +499,48 @@ def test_relocalization_reaches_a_vehicle_a_lane_aside_of_the_keyframes():
     assert KeyframeConfig().relocalize_y_m >= 3.0
     assert error_m(KeyframeConfig(search=near)) < 0.3
     assert error_m(KeyframeConfig(search=near, relocalize_y_m=0.5)) > 0.5
+
+
+def test_disagreement_is_the_share_of_cells_both_fill_whose_groups_differ():
+    ids = {n: i for i, n in enumerate(NAMES)}
+    ref = street(3)
+    query = ref.copy()
+    query[:40] = np.where(query[:40] == ids["road"], ids["terrain"], query[:40])  # fog: road read as terrain
+    query[100:] = 0  # and nothing seen up close
+    both = np.count_nonzero(ref[:100])
+    relabelled = np.count_nonzero(ref[:40] == ids["road"])
+    reg = Registrar(ref[None], SPEC, NAMES, RegisterConfig())
+    assert reg.disagreement(query, 0, np.zeros(3)) == pytest.approx(relabelled / both)
+    assert reg.disagreement(ref, 0, np.zeros(3)) == 0.0
+    assert reg.disagreement(np.zeros_like(ref), 0, np.zeros(3)) == 0.0  # nothing filled by both
+    # a query seen from 1 m aside agrees with the reference where it is moved to, not where it lies
+    aside = np.array([0.0, 1.0, 0.0])
+    moved = seen_from(ref, aside)
+    assert reg.disagreement(moved, 0, aside) < 0.02 < 0.1 < reg.disagreement(moved, 0, np.zeros(3))
+
+
+def test_relocalization_runs_again_with_the_robust_weight_only_where_its_pose_disagrees(monkeypatch):
+    ref = street(11)
+    poses_map = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    rasters = np.stack([ref, seen_from(ref, poses_map[1])])
+    query = seen_from(ref, np.array([1.0, 0.2, 0.0]))
+    conf = KeyframeConfig(relocalize_mismatch_weight=0.5, relocalize_disagreement=0.25)
+    refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0)
+    weights, real = [], refiner._relocalize
+
+    def spy(raster, ids, registrar):
+        weights.append(registrar.conf.mismatch_weight)
+        pose, score = real(raster, ids, registrar)
+        return pose + (0.0, 0.0, 0.01 * len(weights)), score  # tell the passes apart
+
+    monkeypatch.setattr(refiner, "_relocalize", spy)
+    for share, passes in ((0.2, [1.0]), (0.3, [1.0, 0.5])):
+        weights.clear()
+        monkeypatch.setattr(refiner, "disagreement", lambda raster, pose, share=share: share)
+        pose, score = refiner.relocalize(query, np.arange(2))
+        assert weights == passes and np.isfinite(score)
+        assert pose[2] == pytest.approx(0.01 * len(passes), abs=0.005)  # the last pass's pose is taken
+        assert np.hypot(pose[0] - 1.0, pose[1] - 0.2) < 0.3
+    # without a weight of its own, or with relocalize_disagreement 1, there is no second pass
+    for off in (KeyframeConfig(relocalize_mismatch_weight=1.0), KeyframeConfig(relocalize_disagreement=1.0)):
+        assert KeyframeRefiner(rasters, poses_map, SPEC, NAMES, off)._robust is None

@@ -1,11 +1,12 @@
-"""Relocalization before and after c9b88e4 on one map: each drive's tracked replay (as ``sbev
-eval``'s main row, every frame measured) and Table II on every N-th frame (diagnostic behind the
-README's highway figures; not part of the package).
+"""Relocalization settings compared on one map: each drive's tracked replay (as ``sbev eval``'s
+main row, every frame measured) and Table II on every N-th frame (diagnostic behind the README's
+relocalization figures; not part of the package).
 
-    python docs/eval/relocalize/ab.py BUNDLE EVERY DRIVE [DRIVE ...] [--cache DIR]
+    python docs/eval/relocalize/ab.py BUNDLE EVERY DRIVE [DRIVE ...] [--cache DIR] [--settings NAME ...]
 
-"before": ``relocalize_y_m`` 1 m (the near step's), ``relocalize_share`` 0.9, no
-``relocalize_along_weight``; "after": the defaults since c9b88e4 (3.5 m, 0.7, 2).
+Settings (``KeyframeConfig``'s relocalize_* fields): "c9b88e4-before": ``relocalize_y_m`` 1 m (the
+near step's), ``relocalize_share`` 0.9, no ``relocalize_along_weight`` and no second relocalization
+(``relocalize_disagreement`` 1); "c9b88e4": 3.5 m, 0.7, 2, none; "now": the defaults.
 """
 
 from __future__ import annotations
@@ -23,10 +24,11 @@ from sbev.geometry import se2_relative
 from sbev.register import KeyframeConfig
 from sbev.tracking import TrackConfig
 
-DEFAULTS = KeyframeConfig()
+FIELDS = ("relocalize_y_m", "relocalize_share", "relocalize_along_weight", "relocalize_disagreement")
 SETTINGS = {
-    "before": {"relocalize_y_m": 1.0, "relocalize_share": 0.9, "relocalize_along_weight": 0.0},
-    "after": {k: getattr(DEFAULTS, k) for k in ("relocalize_y_m", "relocalize_share", "relocalize_along_weight")},
+    "c9b88e4-before": dict(zip(FIELDS, (1.0, 0.9, 0.0, 1.0), strict=True)),
+    "c9b88e4": dict(zip(FIELDS, (3.5, 0.7, 2.0, 1.0), strict=True)),
+    "now": {k: getattr(KeyframeConfig(), k) for k in (*FIELDS, "relocalize_mismatch_weight")},
 }
 
 
@@ -36,14 +38,15 @@ def main() -> None:
     ap.add_argument("every", type=int)
     ap.add_argument("drives", type=Path, nargs="+")
     ap.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
+    ap.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS))
     args = ap.parse_args()
     for path in args.drives:
         bundle, drive, rasters, true_node = load_test(args.bundle, path, args.cache)
         truth = drive.poses_map
         every, sampled = np.arange(len(drive)), np.arange(0, len(drive), args.every)
         truth_rel = se2_relative(bundle.nodes_map[true_node[sampled]], truth[sampled])
-        for name, update in SETTINGS.items():
-            loc = relocalizing(bundle, update)
+        for name in args.settings:
+            loc = relocalizing(bundle, SETTINGS[name])
             tracked = _metrics(truth, true_node, replay(loc, drive, TrackConfig(), rasters=rasters), every)
             emb = loc.encode(rasters[sampled])
             table2 = fine_errors(loc.fine_given_node(true_node[sampled], emb, rasters[sampled]), truth_rel)
