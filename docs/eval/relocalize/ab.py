@@ -6,7 +6,9 @@ relocalization figures; not part of the package).
 
 Settings (``KeyframeConfig``'s relocalize_* fields): "c9b88e4-before": ``relocalize_y_m`` 1 m (the
 near step's), ``relocalize_share`` 0.9, no ``relocalize_along_weight`` and no second relocalization
-(``relocalize_disagreement`` 1); "c9b88e4": 3.5 m, 0.7, 2, none; "now": the defaults.
+(``relocalize_disagreement`` 1); "c9b88e4": 3.5 m, 0.7, 2, none; "now": the defaults; "always":
+the defaults with every relocalization's second pass taken (disagreements always counted
+``relocalize_mismatch_weight``).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ SETTINGS = {
     "c9b88e4": dict(zip(FIELDS, (3.5, 0.7, 2.0, 1.0), strict=True)),
     "now": {k: getattr(KeyframeConfig(), k) for k in (*FIELDS, "relocalize_mismatch_weight")},
 }
+SETTINGS["always"] = {**SETTINGS["now"], "relocalize_disagreement": 1e-9}  # every second pass taken
 
 
 def main() -> None:

@@ -4,6 +4,7 @@ relocalization figures; not part of the package).
     python docs/eval/relocalize/candidates.py collect BUNDLE DRIVE EVERY OUT.npy [--relocalize-y M] [--cache DIR]
     python docs/eval/relocalize/candidates.py select BUNDLE OUT.npy [OUT.npy ...]
     python docs/eval/relocalize/candidates.py window BUNDLE DRIVE EVERY Y [Y ...] [--cache DIR]
+    python docs/eval/relocalize/candidates.py shares BUNDLE DRIVE EVERY [--cache DIR]
 
 ``collect`` registers every ``EVERY``-th frame of a drive against each keyframe of its true node,
 from the keyframe's own pose (as ``KeyframeRefiner.relocalize`` does), and keeps per candidate the
@@ -12,7 +13,9 @@ refined agreement, the ``along_classes`` agreement at its pose and the near step
 the best, the best of agreement + WEIGHT x along agreement", over a grid. The share is applied to
 the refined agreements only (``relocalize`` applies it to the coarse ones first). ``window``
 prints Table II on every ``EVERY``-th frame as ``sbev eval`` computes it, for each ``relocalize_y_m``
-``Y`` (the map's other keyframe settings, share 0.7 and weight 2).
+``Y`` (the map's other keyframe settings, share 0.7 and weight 2, no second relocalization).
+``shares`` relocalizes every ``EVERY``-th frame once (no second pass) and prints how much its pose
+disagrees with its nearest keyframe (``KeyframeRefiner.disagreement``), and Table II by that share.
 """
 
 from __future__ import annotations
@@ -108,13 +111,37 @@ def window(args: argparse.Namespace) -> None:
     at = np.arange(0, len(drive), args.every)
     truth_rel = se2_relative(bundle.nodes_map[true_node[at]], truth[at])
     for y in args.y:
-        loc = relocalizing(bundle, {"relocalize_y_m": y, "relocalize_share": 0.7, "relocalize_along_weight": 2.0})
+        update = {"relocalize_y_m": y, "relocalize_share": 0.7, "relocalize_along_weight": 2.0}
+        loc = relocalizing(bundle, {**update, "relocalize_disagreement": 1.0})  # c9b88e4's: no second pass
         fine = loc.fine_given_node(true_node[at], loc.encode(rasters[at]), rasters[at])
         e = fine_errors(fine, truth_rel)
         print(
             f"relocalize_y_m {y:g}: x {e['mae_x_m']:.3f} y {e['mae_y_m']:.3f} theta {e['mae_theta_deg']:.3f}",
             flush=True,
         )
+
+
+def shares(args: argparse.Namespace) -> None:
+    bundle, drive, rasters, true_node = load_test(args.bundle, args.drive, args.cache)
+    loc = relocalizing(bundle, {"relocalize_disagreement": 1.0})  # the first relocalization alone
+    found, errors = [], []
+    for f in range(0, len(drive), args.every):
+        pose, score = loc.refiner.relocalize(rasters[f], loc._keyframes_of_node[int(true_node[f])])
+        if not np.isfinite(score):
+            continue
+        found.append(loc.refiner.disagreement(rasters[f], pose))
+        node = bundle.nodes_map[int(true_node[f])]
+        e = np.abs(se2_relative(node, pose) - se2_relative(node, drive.poses_map[f]))
+        e[2] = np.rad2deg(abs(angle_diff(pose[2], drive.poses_map[f, 2])))
+        errors.append(e)
+    share, err = np.array(found), np.array(errors)
+    p10, p50, p90 = np.percentile(share, [10, 50, 90])
+    print(f"{args.drive.name}: {len(share)} frames, disagreement p10 {p10:.2f} median {p50:.2f} p90 {p90:.2f}")
+    for lo, hi in ((0.0, 0.2), (0.2, 0.25), (0.25, 0.3), (0.3, 0.4), (0.4, 1.0)):
+        k = (share >= lo) & (share < hi)
+        if k.any():
+            x, y, t = err[k].mean(axis=0)
+            print(f"  {lo:.2f}-{hi:.2f}: {int(k.sum())} frames, Table II x {x:.3f} y {y:.3f} theta {t:.3f}")
 
 
 def main() -> None:
@@ -136,8 +163,13 @@ def main() -> None:
     w.add_argument("every", type=int)
     w.add_argument("y", type=float, nargs="+")
     w.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
+    d = sub.add_parser("shares")
+    d.add_argument("bundle", type=Path)
+    d.add_argument("drive", type=Path)
+    d.add_argument("every", type=int)
+    d.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
     args = ap.parse_args()
-    {"collect": collect, "select": select, "window": window}[args.cmd](args)
+    {"collect": collect, "select": select, "window": window, "shares": shares}[args.cmd](args)
 
 
 if __name__ == "__main__":
