@@ -147,11 +147,13 @@ class KeyframeConfig(BaseModel):
     relocalize_y_m: float = Field(
         3.5, gt=0.0, description="relocalizing, the half-window across each keyframe (the near step keeps search's)"
     )
-    # In fog and snow the segmenter labels whole regions another class than the map's (vegetation as
-    # building); counted against, they drew the relocalized pose metres off. Counting them less
-    # everywhere cost the other lane what it gained in fog (KITTI 00 on one map, Table II x MAE fog
-    # 0.24 -> 0.14 m, other lane 0.13 -> 0.20 m with 0.5; tracking with it, the highway's node
-    # accuracy fell 99.1 -> 98.4 %), so only a relocalization that disagrees widely runs again with it
+    # In fog and snow the segmenter labels whole regions another class than the map's (terrain as
+    # building, 1658 cells of one fog frame); counted against, they drew the relocalized pose metres
+    # off. Counting them less everywhere cost the other lane what it gained in fog (KITTI 00 on one
+    # map, Table II x MAE fog 0.24 -> 0.14 m, other lane 0.13 -> 0.20 m with 0.5; tracking with it,
+    # the highway's node accuracy fell 99.1 -> 98.4 %), so only a relocalization that disagrees
+    # widely runs again with it (Table II x MAE fog 0.25 -> 0.14 m, the other lane's unchanged: the
+    # README's KITTI 00 section)
     relocalize_mismatch_weight: float = Field(
         0.5,
         ge=0.0,
@@ -160,7 +162,7 @@ class KeyframeConfig(BaseModel):
     )
     # the share of the cells the query and its nearest keyframe both fill whose groups differ, at the
     # relocalized pose: KITTI 00 on one map, median 0.14 in morning, 0.16 in the other lane, 0.22 in
-    # fog, 0.25 in snow; frames above 0.3 erred 0.2-1.5 m along (the README)
+    # fog, 0.25 in snow; frames above 0.3 erred 0.2-1.3 m along (every 6th frame, the README)
     relocalize_disagreement: float = Field(
         0.25,
         gt=0.0,
