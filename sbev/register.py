@@ -746,10 +746,7 @@ class Registrar:
     def _along_reference(self, node: int, border: int) -> np.ndarray:
         """``node``'s reference as ``_bits`` of ``along_classes`` inside a zero border of
         ``border`` cells (cells moved off the raster see nothing), for ``_agreement``."""
-        n = self.spec.size_px
-        ref = np.zeros((n + 2 * border,) * 2, np.uint8)
-        ref[border : border + n, border : border + n] = self._along_bits[self._references[node]]
-        return ref
+        return np.pad(self._along_bits[self._references[node]], border)
 
     def along_agreement(self, query: np.ndarray, node: int, pose_rel: np.ndarray) -> float:
         """Agreement (cells, as ``_agreement`` counts) of ``query``'s ``along_classes`` with
@@ -911,9 +908,10 @@ class KeyframeRefiner:
         taken. Pose (3,) in the map frame and its score; NaN where ``ids`` is empty."""
         if not len(ids):
             return np.full(3, np.nan), float("nan")
-        pose, score = self._relocalize(raster, np.asarray(ids), self._registrar)
+        ids = np.asarray(ids)
+        pose, score = self._relocalize(raster, ids, self._registrar)
         if self._robust is not None and self.disagreement(raster, pose) > self.conf.relocalize_disagreement:
-            pose, score = self._relocalize(raster, np.asarray(ids), self._robust)
+            pose, score = self._relocalize(raster, ids, self._robust)
         return pose, score
 
     def _relocalize(self, raster: np.ndarray, ids: np.ndarray, registrar: Registrar) -> tuple[np.ndarray, float]:
