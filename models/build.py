@@ -26,6 +26,7 @@ from models.config import MapBuildConfig
 from models.losses import node_contrastive
 from models.nets import AutoEncoder, Regressor, SegNet
 from sbev.bundle import write_bundle
+from sbev.camera import resize_nearest
 from sbev.datasets import open_drive
 from sbev.datasets.drive import Drive
 from sbev.errors import ConfigError, DatasetError, SbevError
@@ -66,7 +67,8 @@ class BuildError(SbevError):
 
 # Raised whenever this module's code changes what a bundle holds for the same config (its
 # held-out metrics, its covariance): cached bundles made by older code are then not reused.
-BUILD_REVISION = 2
+# 3: the segmenter's training labels resized on pixel centres (``resize_nearest``)
+BUILD_REVISION = 3
 
 
 @dataclass
@@ -181,7 +183,7 @@ def _train_segmenter(
     for i in _bar(ids, "segmenter data", progress, unit="frame"):
         d = drives[frames.drive[i]]
         images.append(cv2.resize(d.left_rgb(int(frames.index[i])), (w, h), interpolation=cv2.INTER_AREA))
-        labels.append(cv2.resize(d.gt_class_ids(int(frames.index[i])), (w, h), interpolation=cv2.INTER_NEAREST))
+        labels.append(resize_nearest(d.gt_class_ids(int(frames.index[i])), w, h))
     images, labels = np.stack(images), np.stack(labels)
     net = SegNet(NUM_CLASSES, c.width, c.input_norm).to(_DEVICE)
     opt = torch.optim.Adam(net.parameters(), lr=c.lr)

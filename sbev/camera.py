@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -15,6 +16,16 @@ from sbev.errors import CameraError, DatasetError
 
 # Columns are the camera axes (x right, y down, z forward) written in the vehicle frame.
 VEHICLE_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def resize_nearest(image: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
+    """Nearest-neighbour resize on the pixel-centre convention of INTER_AREA, INTER_LINEAR and
+    ``StereoRig.scaled``: each output pixel takes the input pixel under its centre. OpenCV's
+    INTER_NEAREST takes the one under its top-left corner instead: a label image downsampled
+    621 -> 320 with it sat a pixel up and left of its image, and the segmenter trained on it saw
+    kerbs and markings a pixel lower, nearer, and narrower apart (KITTI 00, the other lane 3.5 m
+    aside registered 0.14 m short of it, the README)."""
+    return cv2.resize(image, (width_px, height_px), interpolation=cv2.INTER_NEAREST_EXACT)
 
 
 def _rot_x(a: float) -> np.ndarray:

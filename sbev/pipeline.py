@@ -17,6 +17,11 @@ from sbev.stereo import StereoConfig, StereoMatcher
 
 DepthSource = Literal["stereo", "gt"]
 
+# Raised whenever this module's code, or what it calls, changes the S-BEV of the same frame under
+# the same bundle: S-BEVs cached by older code are then not reused (``sbev.evaluation.cache``).
+# 2: segmenter labels and downscaled disparities resized on pixel centres (``resize_nearest``)
+PIPELINE_REVISION = 2
+
 
 class FramePipeline:
     """Turns one stereo frame into semantic points; one instance per thread."""

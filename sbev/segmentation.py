@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from sbev.camera import resize_nearest
 from sbev.errors import SegmentationError
 from sbev.labels import LABEL_SETS, SBEV_CLASSES, VKITTI2_TO_SBEV, ClassTable, lookup_table
 
@@ -179,5 +180,5 @@ class OnnxSegmenter:
             raise SegmentationError(f"segmenter produced class ids outside 0..{self._num_source - 1}")
         ids = self._lut[labels]
         if ids.shape != (h, w):
-            ids = cv2.resize(ids, (w, h), interpolation=cv2.INTER_NEAREST)
+            ids = resize_nearest(ids, w, h)
         return ids

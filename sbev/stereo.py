@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from sbev.camera import StereoRig
+from sbev.camera import StereoRig, resize_nearest
 from sbev.errors import StereoError
 
 _MODES = {
@@ -133,8 +133,8 @@ class StereoMatcher:
             valid &= self._wls.getConfidenceMap() >= 255.0 * c.wls_min_confidence  # the map is 0..255
         disp[~valid] = 0.0
         if c.image_scale != 1.0:
-            disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_NEAREST) / c.image_scale
-            valid = cv2.resize(valid.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+            disp = resize_nearest(disp, w, h) / c.image_scale
+            valid = resize_nearest(valid.astype(np.uint8), w, h) > 0
         return disp, valid
 
     def depth(self, left: np.ndarray, right: np.ndarray, rig: StereoRig) -> DepthResult:

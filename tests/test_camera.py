@@ -9,6 +9,7 @@ from sbev.camera import (
     read_kitti_calib,
     read_vkitti2_extrinsics,
     read_vkitti2_intrinsics,
+    resize_nearest,
 )
 from sbev.errors import CameraError, DatasetError
 
@@ -66,6 +67,16 @@ def test_vkitti2_readers(tmp_path):
     extr.write_text(f"x\n0 0 {bad}\n")
     with pytest.raises(DatasetError, match="not a rigid"):
         read_vkitti2_extrinsics(extr)
+
+
+@pytest.mark.parametrize("src, dst", [(621, 320), (320, 621), (1242, 320), (96, 188)])
+def test_resize_nearest_takes_the_pixel_under_each_centre(src, dst):
+    # column and row indices as values: each output pixel holds the input pixel its centre falls in
+    image = np.add.outer(np.arange(src) * 10000, np.arange(src)).astype(np.float32)
+    out = resize_nearest(image, dst, dst)
+    centre = (np.arange(dst) + 0.5) * src / dst - 0.5  # each output centre in input pixels
+    for taken in (out[0] % 10000, out[:, 0] // 10000):
+        assert np.abs(taken - centre).max() <= 0.5 + 1e-6  # a centre on a border may go either way
 
 
 def test_scaled_rig_and_checks():

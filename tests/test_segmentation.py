@@ -64,6 +64,27 @@ def test_onnx_segmenter_maps_model_classes(tmp_path):
     assert set(out[:, :2].ravel()) == {SBEV_CLASSES.id_of("building")}
 
 
+def test_onnx_segmenter_resized_keeps_boundaries_in_place(tmp_path):
+    # run at 320 columns on a 621-column image (the car rig at half resolution), a red | blue
+    # boundary comes back where it was: on pixel centres within a pixel, on average within a
+    # fifth (OpenCV's INTER_NEAREST put it half a pixel right, and a pixel with the training labels)
+    weights = np.zeros((19, 3))
+    weights[CITYSCAPES_NAMES.index("road"), 0] = 1.0
+    weights[CITYSCAPES_NAMES.index("building"), 2] = 1.0
+    path = conv_segmenter(tmp_path / "seg.onnx", weights)
+    seg = OnnxSegmenter(OnnxSegmenterConfig(model_path=path, mean=(0, 0, 0), std=(1, 1, 1), input_size_hw=(4, 320)))
+    offsets = []
+    for boundary in range(100, 160):
+        img = np.zeros((8, 621, 3), np.uint8)
+        img[:, :boundary] = (255, 0, 0)
+        img[:, boundary:] = (0, 0, 255)
+        ids = seg.segment(img)
+        assert (ids == ids[:1]).all()  # rows alike
+        offsets.append(int(np.argmax(ids[0] != SBEV_CLASSES.id_of("road"))) - boundary)
+    assert max(map(abs, offsets)) <= 1
+    assert abs(np.mean(offsets)) < 0.2
+
+
 def test_onnx_segmenter_with_custom_label_names(tmp_path):
     path = conv_segmenter(tmp_path / "seg.onnx", np.array([[1.0, 0, 0], [0, 1.0, 0]]))
     cfg = OnnxSegmenterConfig(

@@ -18,7 +18,7 @@ from sbev.bundle import Bundle
 from sbev.datasets import open_drive
 from sbev.errors import ConfigError
 from sbev.io import atomic_write_json
-from sbev.pipeline import drive_sbev_array
+from sbev.pipeline import PIPELINE_REVISION, drive_sbev_array
 from sbev.sim.scene import SimConfig
 
 CACHE_VERSION = 1  # bump when what a key produces changes
@@ -73,7 +73,7 @@ def bundle_sbevs(
     if seg_sha is None and "labels" not in oracle:
         raise ConfigError(f"{bundle.source}: the map has no segmenter; run with the labels oracle")
     key = key_of(
-        "sbev", drive_key(drive_path), seg_sha if "labels" not in oracle else "labels",
+        "sbev", PIPELINE_REVISION, drive_key(drive_path), seg_sha if "labels" not in oracle else "labels",
         m.bev_spec.model_dump(), m.stereo, sorted(oracle), odometry,
     )  # fmt: skip
     out = cache / "sbev" / f"{key}.npy"
