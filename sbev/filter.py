@@ -41,6 +41,13 @@ class FilterConfig:
     # fixes arrive at the camera rate with a slowly drifting bias: they are not independent, so
     # each one counts for less than its own sigma says
     gnss_sigma_scale: float = 3.0
+    # A filter held off by tight S-BEV measurements that agree among themselves (a dash period,
+    # 12 m, along a highway in fog) takes each fix at a few centimetres and keeps every one inside
+    # the gate: averaged, the fixes' innovations say so. Where their running mean (over about
+    # gnss_drift_fixes fixes) exceeds gnss_drift_sigmas of the fixes' own sigma, the filter restarts
+    # from the fixes as after gnss_reset_after rejections (0 sigmas: never)
+    gnss_drift_fixes: int = 50
+    gnss_drift_sigmas: float = 4.0
     # Until an S-BEV measurement has been fused since the (re)start, one is fused only when the one
     # before it, dead-reckoned to its time, agrees within these (0 m: off). A filter started from a
     # fix takes whatever comes first, and the first S-BEVs of a drive are sparse (accumulation has
@@ -101,6 +108,8 @@ class LocalizationFilter:
         self.unfused_in_row = 0
         self.last_rejected_source: str | None = None  # the caller's name for the last one gated out
         self.gnss_rejected_in_row = 0
+        self.gnss_innovation_m = np.zeros(2)  # running mean of fix - state since the (re)start
+        self.gnss_fixes = 0  # fixes in that mean
         self.resets = 0
         self.reanchors = 0  # times the state was doubted after a run of rejections
         self.anchored = False  # an S-BEV measurement fused since the (re)start
@@ -134,6 +143,7 @@ class LocalizationFilter:
         self._ekf.P = np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
         self.initialised = True
         self.anchored, self.held, self.held_t_s = False, None, None
+        self.gnss_innovation_m, self.gnss_fixes = np.zeros(2), 0
 
     def initialise(self, pose_map: np.ndarray, sigma_xy_m: float, sigma_theta_rad: float) -> None:
         """Start from a known pose (a client's initial pose, or a GNSS fix with heading unknown)."""
@@ -237,12 +247,21 @@ class LocalizationFilter:
         if not self.initialised:
             self._init(np.array([xy_m[0], xy_m[1], 0.0]), max(sigma_m, self.config.init_sigma_xy_m), np.pi)
             return True
+        c = self.config
+        innovation = xy_m - self._ekf.x[:2, 0]
+        self.gnss_fixes += 1
+        self.gnss_innovation_m += (innovation - self.gnss_innovation_m) / min(self.gnss_fixes, c.gnss_drift_fixes)
         H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-        accepted = self._gated_update(xy_m, H, np.eye(2) * (sigma_m * self.config.gnss_sigma_scale) ** 2)
+        accepted = self._gated_update(xy_m, H, np.eye(2) * (sigma_m * c.gnss_sigma_scale) ** 2)
         self.gnss_rejected_in_row = 0 if accepted else self.gnss_rejected_in_row + 1
-        if self.gnss_rejected_in_row >= self.config.gnss_reset_after:
+        drifted = (
+            c.gnss_drift_sigmas > 0
+            and self.gnss_fixes >= c.gnss_drift_fixes
+            and float(np.hypot(*self.gnss_innovation_m)) > c.gnss_drift_sigmas * sigma_m
+        )
+        if self.gnss_rejected_in_row >= c.gnss_reset_after or drifted:
             theta = self._ekf.x[2, 0]
-            self._init(np.array([xy_m[0], xy_m[1], theta]), max(sigma_m, self.config.init_sigma_xy_m), 0.5)
+            self._init(np.array([xy_m[0], xy_m[1], theta]), max(sigma_m, c.init_sigma_xy_m), 0.5)
             self.gnss_rejected_in_row = 0
             self.rejected_in_row = self.unfused_in_row = 0
             self.resets += 1
@@ -260,6 +279,8 @@ class LocalizationFilter:
                 "unfused_in_row": self.unfused_in_row,
                 "last_rejected_source": self.last_rejected_source,
                 "gnss_rejected_in_row": self.gnss_rejected_in_row,
+                "gnss_innovation_m": self.gnss_innovation_m.tolist(),
+                "gnss_fixes": self.gnss_fixes,
                 "resets": self.resets,
                 "reanchors": self.reanchors,
                 "anchored": self.anchored,
@@ -298,6 +319,8 @@ class LocalizationFilter:
         f.unfused_in_row = int(head.get("unfused_in_row", f.rejected_in_row))
         f.last_rejected_source = head.get("last_rejected_source")
         f.gnss_rejected_in_row = int(head.get("gnss_rejected_in_row", 0))
+        f.gnss_innovation_m = np.array(head.get("gnss_innovation_m", [0.0, 0.0]), np.float64)
+        f.gnss_fixes = int(head.get("gnss_fixes", 0))
         f.resets = int(head.get("resets", 0))
         f.reanchors = int(head.get("reanchors", 0))
         f.anchored = bool(head.get("anchored", f.initialised))  # states saved before consensus: as they ran

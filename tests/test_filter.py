@@ -68,6 +68,8 @@ def test_serialisation_round_trips_exactly():
     for k in range(1, 20):
         f.predict(t[k], 10.0, 0.02)
         f.update_pose(t[k], truth[k] + 0.1, COV)
+        if k % 5 == 0:
+            f.update_gnss(t[k], truth[k, :2] + 0.5, 2.0)
     g = LocalizationFilter.from_bytes(f.to_bytes())
     assert np.array_equal(g.x, f.x) and np.array_equal(g.P, f.P)
     counters = (
@@ -78,11 +80,13 @@ def test_serialisation_round_trips_exactly():
         "unfused_in_row",
         "last_rejected_source",
         "gnss_rejected_in_row",
+        "gnss_fixes",
         "resets",
         "initialised",
         "anchored",
     )
     assert [getattr(g, c) for c in counters] == [getattr(f, c) for c in counters]
+    assert g.gnss_fixes == 3 and np.array_equal(g.gnss_innovation_m, f.gnss_innovation_m)
     f.predict(2.0, 10.0, 0.0)
     g.predict(2.0, 10.0, 0.0)
     assert np.array_equal(g.x, f.x)
@@ -360,3 +364,29 @@ def test_a_frames_velocities_carry_it_to_the_next_frame_as_dead_reckoning_does()
         np.testing.assert_allclose(f.x, dead_reckoned[k], atol=1e-12, err_msg=f"frame {k}")
     g = LocalizationFilter.from_bytes(f.to_bytes())  # the service keeps the velocities with the state
     assert g.velocities == f.velocities == (0.0, 0.0)
+
+
+def held_off_by_agreeing_measurements(
+    offset_long_m: float, fix_bias_m: float, config: FilterConfig | None = None, n: int = 200
+) -> LocalizationFilter:
+    """A filter fed S-BEV poses ``offset_long_m`` ahead of the truth, tight and agreeing, and a
+    fix every frame ``fix_bias_m`` aside of the truth (sigma 1.66 m, the simulator's)."""
+    truth, t = drive(n, w=0.0)
+    f = LocalizationFilter(config)
+    for k in range(n):
+        if k:
+            f.predict(t[k], 10.0, 0.0)
+        f.update_gnss(t[k], truth[k, :2] + [0.0, fix_bias_m], 1.66)
+        f.update_pose(t[k], truth[k] + [offset_long_m, 0.0, 0.0], np.diag([0.25**2, 0.1**2, 1e-4]))
+    return f
+
+
+def test_a_state_the_fixes_keep_disagreeing_with_inside_the_gate_is_restarted():
+    # 12 m ahead (a highway's dash period) every fix passes the gate at a few centimetres
+    f = held_off_by_agreeing_measurements(12.0, 0.0)
+    assert f.resets >= 1 and f.rejected < f.config.gnss_reset_after
+    # a fix bias of 5 m, 3 of its sigmas, is not a drift (the simulator's drives reach 2.9)
+    g = held_off_by_agreeing_measurements(0.0, 5.0)
+    assert g.resets == 0 and g.gnss_fixes == 199  # the first fix starts the filter
+    # off, the first is never restarted
+    assert held_off_by_agreeing_measurements(12.0, 0.0, FilterConfig(gnss_drift_sigmas=0.0)).resets == 0
