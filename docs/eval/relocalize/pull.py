@@ -25,7 +25,6 @@ from sbev.bundle import load_bundle
 from sbev.datasets import open_drive
 from sbev.evaluation.cache import bundle_sbevs
 from sbev.geometry import se2_relative
-from sbev.localizer import Localizer
 from sbev.register import KeyframeRefiner
 
 ORACLES = {"none": (), "depth": ("depth",), "labels": ("labels",), "depth+labels": ("depth", "labels")}
@@ -42,7 +41,6 @@ def main() -> None:
     args = ap.parse_args()
     bundle = load_bundle(args.bundle)
     m = bundle.manifest
-    spec = Localizer(bundle).spec
     _, keyframes_map = bundle.keyframes()
     mapping = open_drive(args.map_drive)
     gap = np.hypot(*(mapping.poses_map[None, :, :2] - keyframes_map[:, None, :2]).transpose(2, 0, 1))
@@ -57,7 +55,7 @@ def main() -> None:
         mapping_sbevs, _ = bundle_sbevs(args.cache, args.map_drive, bundle, oracle, "ins", False)
         sbevs, _ = bundle_sbevs(args.cache, args.drive, bundle, oracle, "ins", False)
         refiner = KeyframeRefiner(
-            mapping_sbevs[frame_of_keyframe], keyframes_map, spec, m.class_names, m.fine_pose.keyframes
+            mapping_sbevs[frame_of_keyframe], keyframes_map, m.bev_spec, m.class_names, m.fine_pose.keyframes
         )
         found = refiner.register(sbevs[sampled], truth).poses_map
         ok = np.isfinite(found).all(axis=1)
