@@ -170,6 +170,17 @@ class KeyframeConfig(BaseModel):
         description="relocalizing, a pose that disagrees with its nearest keyframe on more than this share of the "
         "cells both fill is relocalized again with relocalize_mismatch_weight (1: never)",
     )
+    # A tracker's prior that is metres wide (its first frames, from GNSS and the node step) was
+    # searched within search.search_x_m of it alone: a registration 2-4 m off could not come back,
+    # was fused as direct and tight, and every later one was seeded there (the highway's other lane
+    # in fog locked 3.5-5 m ahead at frame 18 and walked on to 9 m). Where dashes repeat every P m,
+    # keep this and search.along_window_m under P / 4, so the dashes decide within half a period
+    prior_search_x_m: float | None = Field(
+        None,
+        gt=0.0,
+        description="the half-window along the road a tracker's prior may widen the near step's search to "
+        "(where the prior is that uncertain); None: search.search_x_m, the near step's own",
+    )
     max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
     max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
     cache_size: int = Field(64, ge=0, description="keyframe spectra kept (least recently used go)")
@@ -806,14 +817,19 @@ class KeyframeRefiner:
         self.coarse = coarse
         # headings reach the node step's window when relocalizing, and offsets across relocalize_y_m;
         # the near step passes its own window
+        # and along the road as far as a prior may widen it; each call passes its own window
+        near_x = conf.search.search_x_m
+        prior_x = max(near_x, conf.prior_search_x_m or near_x)
         search = conf.search.model_copy(
             update={
+                "search_x_m": prior_x,
                 "search_deg": max(conf.search.search_deg, relocalize_deg),
                 "search_y_m": max(conf.search.search_y_m, conf.relocalize_y_m),
             }
         )
-        self._near_window = (conf.search.search_x_m, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
-        self._relocalize_window = (search.search_x_m, search.search_y_m, float(np.deg2rad(relocalize_deg)))
+        self._near_window = (near_x, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
+        self._prior_cap = (prior_x, *self._near_window[1:])  # a prior's window may reach this far
+        self._relocalize_window = (near_x, search.search_y_m, float(np.deg2rad(relocalize_deg)))
         self._registrar = Registrar(rasters, spec, class_names, search, cache_size=conf.cache_size)
         # the second relocalization's (relocalize_disagreement); None where it would be the same
         robust = search.model_copy(update={"mismatch_weight": conf.relocalize_mismatch_weight})
@@ -845,9 +861,10 @@ class KeyframeRefiner:
         climb: bool = False,
     ) -> KeyframeFit:
         """Each raster registered against the keyframes nearest its guess in ``poses_map`` (N, 3),
-        within ``half_windows`` (N, 3: x m, y m, heading rad; never wider than the config's) where
-        given; NaN where no keyframe is near. The pose is the agreement-weighted mean of those
-        within ``fuse_share`` of the best (see ``KeyframeConfig``); score and spread are the best's.
+        within ``half_windows`` (N, 3: x m, y m, heading rad; never wider than the near step's,
+        but along x up to ``prior_search_x_m``) where given; NaN where no keyframe is near. The pose
+        is the agreement-weighted mean of those within ``fuse_share`` of the best (see
+        ``KeyframeConfig``); score and spread are the best's.
         ``climb``: the guesses are within a few cells of the truth (a confident tracker's), and the
         registration climbs from them instead of searching the window (``Registrar.register_close``)."""
         return self._register(rasters, poses_map, half_windows, climb, self._registrar)
@@ -879,9 +896,11 @@ class KeyframeRefiner:
         return KeyframeFit(out, scores, spreads)
 
     def _windows(self, half_windows: np.ndarray | None, n: int) -> np.ndarray:
-        """(n, 3) half-windows of the near step: those given, never wider than its own."""
-        near = np.asarray(self._near_window)
-        return np.broadcast_to(near if half_windows is None else np.minimum(half_windows, near), (n, 3))
+        """(n, 3) half-windows of the near step: its own, or those given (a prior's), never wider
+        than its own but along the road, where they may reach ``prior_search_x_m``."""
+        if half_windows is None:
+            return np.broadcast_to(np.asarray(self._near_window), (n, 3))
+        return np.broadcast_to(np.minimum(half_windows, np.asarray(self._prior_cap)), (n, 3))
 
     def at_edge(self, guesses_map: np.ndarray, poses_map: np.ndarray, half_windows: np.ndarray | None) -> np.ndarray:
         """(N,) bool: registered ``poses_map`` that stopped within a tenth of the window's edge

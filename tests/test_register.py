@@ -156,6 +156,33 @@ def test_a_view_fog_cuts_short_is_placed_along_the_road_by_its_dashes_and_posts(
     assert np.abs(errors_along).max() < 0.3
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_prior_metres_wide_is_searched_as_wide_along_the_road(seed):
+    # a tracker's first frames: the prior is 2 m behind the vehicle and says so (window 2.5 m).
+    # Searched within the near step's own 1.5 m it cannot reach the truth; with prior_search_x_m
+    # it does, its dashes placing it (the highway's other lane in fog, the README)
+    world = highway(seed)
+    ref = in_view(world, 40.0)
+    rel = np.array([2.0, 0.1, 0.0])
+    query = in_view(seen_from(world, rel), 12.0)
+    prior, window = np.zeros((1, 3)), np.array([[2.5, 1.0, np.deg2rad(1.5)]])
+    own = KeyframeConfig()
+    wide = own.model_copy(
+        update={"prior_search_x_m": 2.5, "search": own.search.model_copy(update={"along_window_m": 2.5})}
+    )
+    found = {}
+    for name, conf in (("own", own), ("wide", wide)):
+        refiner = KeyframeRefiner(ref[None], np.zeros((1, 3)), SPEC, NAMES, conf)
+        pose = refiner.register(query[None], prior, window).poses_map[0]
+        found[name] = (pose, bool(refiner.at_edge(prior, pose[None], window)[0]))
+    assert found["own"][1]  # the near step's window held it: stopped at its edge, not a direct measurement
+    pose, edge = found["wide"]
+    assert abs(pose[0] - rel[0]) < 0.3 and abs(pose[1] - rel[1]) < 0.3 and not edge
+    # without a prior's window the near step keeps its own
+    refiner = KeyframeRefiner(ref[None], np.zeros((1, 3)), SPEC, NAMES, wide)
+    assert refiner.at_edge(prior, refiner.register(query[None], prior).poses_map, None)[0]
+
+
 def test_along_classes_must_be_the_maps():
     with pytest.raises(BevError, match="along_classes.*kerbstone"):
         Registrar(street(0)[None], SPEC, NAMES, RegisterConfig(along_classes=("lane_marking", "kerbstone")))

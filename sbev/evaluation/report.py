@@ -104,6 +104,7 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
     atomic_write_json(out / "results.json", results)
 
     cfg = results["config"]
+    kf = bundle.manifest.fine_pose.keyframes
     md = [
         f"# sbev eval: {suite.name}",
         "",
@@ -118,21 +119,24 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
             "retrieved nodes, seeded by the filter's prediction while retrieval is gated and by the regressor "
             "otherwise"
             + (
-                f", then against the {bundle.manifest.fine_pose.keyframes.candidates} nearest keyframes "
-                f"({bundle.manifest.fine_pose.keyframes.spacing_m:g} m apart or turned "
-                f"{bundle.manifest.fine_pose.keyframes.spacing_deg:g}°; the poses of those agreeing within "
-                f"{bundle.manifest.fine_pose.keyframes.fuse_share:g} of the best averaged), or, without a prior, "
+                f", then against the {kf.candidates} nearest keyframes "
+                f"({kf.spacing_m:g} m apart or turned "
+                f"{kf.spacing_deg:g}°; the poses of those agreeing within "
+                f"{kf.fuse_share:g} of the best averaged), or, without a prior, "
                 "every keyframe of the node reached, of those within "
-                f"{bundle.manifest.fine_pose.keyframes.relocalize_share:g} of the best coarse agreement the best "
+                f"{kf.relocalize_share:g} of the best coarse agreement the best "
                 "refined agreement plus "
-                f"{bundle.manifest.fine_pose.keyframes.relocalize_along_weight:g} times that of the classes that "
+                f"{kf.relocalize_along_weight:g} times that of the classes that "
                 "say where along the road one stands taken, then the near step from its pose (all of it again with "
-                f"mismatch weight {bundle.manifest.fine_pose.keyframes.relocalize_mismatch_weight:g} where that pose "
+                f"mismatch weight {kf.relocalize_mismatch_weight:g} where that pose "
                 "disagrees with its nearest keyframe on more than "
-                f"{bundle.manifest.fine_pose.keyframes.relocalize_disagreement:g} of the cells both fill); while the "
+                f"{kf.relocalize_disagreement:g} of the cells both fill); while the "
                 "filter's position sigma is below "
                 f"{suite.track.direct_max_sigma_m:g} m and its heading sigma below "
-                f"{suite.track.direct_max_sigma_deg:g}°, straight against the keyframes near its prediction. "
+                f"{suite.track.direct_max_sigma_deg:g}°, straight against the keyframes near its prediction "
+                f"(within {suite.track.prior_window_sigmas:g} of its sigmas, at most "
+                f"{kf.prior_search_x_m or kf.search.search_x_m:g} m along the road; dashes and posts searched "
+                f"{kf.search.along_window_m:g} m around the optimum). "
                 "Table II relocalizes over the true node's keyframes"
                 if bundle.manifest.keyframes
                 else ""
