@@ -155,9 +155,27 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def resolve(preset: str, **overrides) -> MapBuildConfig:
+def _merged(base: dict, over: dict) -> dict:
+    """``over`` on ``base``, section by section at every depth."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def resolve(preset: str, build: dict | None = None, **overrides) -> MapBuildConfig:
+    """The preset's config with ``build`` (a suite's "build" section, or ``sbev map build
+    --build``'s file: MapBuildConfig fields) merged into it at every depth, so a nested section
+    changes the keys it names and keeps the preset's (or the default's) others, then
+    ``overrides`` set whole."""
     if preset not in PRESETS:
         from sbev.errors import ConfigError
 
         raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
-    return MapBuildConfig.model_validate({**PRESETS[preset], "preset": preset, **overrides})
+    merged = dict(build or {})
+    for key, value in merged.items():
+        field = MapBuildConfig.model_fields.get(key)
+        base = PRESETS[preset].get(key, None if field is None else field.default)
+        if isinstance(value, dict) and base is not None and hasattr(base, "model_dump"):
+            merged[key] = _merged(base.model_dump(), value)
+    return MapBuildConfig.model_validate({**PRESETS[preset], "preset": preset, **merged, **overrides})

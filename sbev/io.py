@@ -1,4 +1,4 @@
-"""Atomic file writes: write beside the target, then rename over it."""
+"""Atomic file writes (write beside the target, then rename over it) and JSON settings reads."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sbev.errors import SbevError
+from sbev.errors import ConfigError, SbevError
 
 
 def _umask() -> int:
@@ -56,3 +56,18 @@ def png_bytes(image: np.ndarray, rgb: bool = False) -> bytes:
 
 def write_png(path: Path, image: np.ndarray, rgb: bool = False) -> None:
     atomic_write_bytes(path, png_bytes(image, rgb))
+
+
+def read_json_object(path: Path, what: str, error: type[SbevError] = ConfigError) -> dict:
+    """The JSON object in ``path`` (a file of settings: ``what`` names it in the messages);
+    a missing file, bad JSON or anything but an object raises ``error`` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: {what} not found")
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:  # UnicodeDecodeError is a ValueError
+        raise error(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(raw, dict):
+        raise error(f"{path}: {what} must be a JSON object")
+    return raw

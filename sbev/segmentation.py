@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sbev.camera import resize_nearest
 from sbev.errors import SegmentationError
+from sbev.io import read_json_object
 from sbev.labels import LABEL_SETS, SBEV_CLASSES, VKITTI2_TO_SBEV, ClassTable, lookup_table
 
 
@@ -105,15 +106,8 @@ class OnnxSegmenterConfig(BaseModel):
 
 def read_segmenter_config(path: Path, **overrides) -> OnnxSegmenterConfig:
     """An :class:`OnnxSegmenterConfig` from a JSON file; a relative ``model_path`` is relative to it."""
-    import json
-
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise SegmentationError(f"{path}: cannot read segmenter config ({exc})") from None
-    if not isinstance(raw, dict):
-        raise SegmentationError(f"{path}: a segmenter config is a JSON object")
+    raw = read_json_object(path, "segmenter config", SegmentationError)
     model = Path(raw.get("model_path", ""))
     raw["model_path"] = model if model.is_absolute() else path.parent / model
     if not Path(raw["model_path"]).is_file():

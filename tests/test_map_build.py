@@ -423,3 +423,48 @@ def test_a_prior_registers_against_the_node_under_it_when_retrieval_picks_one_fa
     err_m = np.linalg.norm(np.array([x.pose_map[:2] for x in meas]) - d.poses_map[near, :2], axis=1)
     assert np.median(err_m) < 1.0 and all(x.score > 0 for x in meas)
     assert all(x.node != far for x in meas)
+
+
+def test_build_settings_merge_into_the_preset_at_every_depth():
+    highway = {
+        "topo_translation_m": 40.0,
+        "fine_pose": {"keyframes": {"prior_search_x_m": 3.0, "search": {"along_window_m": 3.0}}},
+    }
+    conf = resolve("tiny", highway, seed=3)
+    kf = conf.fine_pose.keyframes
+    assert conf.topo_translation_m == 40.0 and conf.seed == 3 and conf.bev.size_px == 64  # the preset's raster kept
+    assert kf.prior_search_x_m == 3.0 and kf.search.along_window_m == 3.0
+    assert kf.search.search_x_m == 1.5 and kf.candidates == 2  # the keyframes' own defaults, not RegisterConfig's
+
+
+def test_map_build_takes_its_settings_from_a_file_and_names_a_bad_one(tmp_path, monkeypatch):
+    from sbev.cli.mapping import run_build
+
+    built = {}
+    metrics = {"heldout_frames": 1, "node_accuracy": 1.0, "mae_x_m": 0.0, "mae_y_m": 0.0, "mae_theta_deg": 0.0}
+
+    def build(conf, drives, out):  # stands in for training: what reached it is the point
+        built["conf"] = conf
+        return {"metrics": metrics, "timings_s": {"total_s": 0.0}, "nodes": 1, "frames": 1}
+
+    monkeypatch.setattr(build_mod, "main", build)
+    settings = tmp_path / "highway.json"
+    settings.write_text(json.dumps({"fine_pose": {"keyframes": {"behind_first": True, "candidates": 1}}}))
+    run_build([tmp_path], tmp_path / "m.tar.gz", "tiny", "base", 0, "cpu", (), None, settings)
+    kf = built["conf"].fine_pose.keyframes
+    assert kf.behind_first is True and kf.candidates == 1 and kf.fuse_share == 0.8
+    for text, message in (
+        (None, "build settings file not found"),
+        ("{", "not valid JSON"),
+        ("[1]", "must be a JSON object"),
+        ('{"fine_pose": {"keyframes": {"prior_search_xm": 3}}}', "fine_pose.keyframes.prior_search_xm"),
+        ('{"fine_pose": {"keyframes": {"prior_search_x_m": -1}}}', "greater than 0"),
+    ):
+        path = tmp_path / "bad.json"
+        path.unlink(missing_ok=True)
+        if text is not None:
+            path.write_text(text)
+        r = sbev("map", "build", tmp_path, "--out", tmp_path / "x.tar.gz", "--build", path, check=False)
+        assert r.returncode == 1 and message in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
+        assert str(path) in r.stderr
+    assert not (tmp_path / "x.tar.gz").exists()

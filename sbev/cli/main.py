@@ -47,11 +47,18 @@ def map_build_cmd(
     segmenter: Annotated[
         Path | None, typer.Option(help="an external ONNX segmenter's config JSON instead of training one")
     ] = None,
+    build: Annotated[
+        Path | None,
+        typer.Option(
+            help='JSON of map-building settings merged into the preset at every depth, as a suite\'s "build" '
+            "section (a highway's: suites/highway.json)"
+        ),
+    ] = None,
 ) -> None:
     """Train the segmenter, autoencoder, index and regressor on drives; write a validated bundle."""
     from sbev.cli.mapping import run_build
 
-    run_build(drives, out, preset, ablation, seed, device, tuple(oracle or ()), segmenter)
+    run_build(drives, out, preset, ablation, seed, device, tuple(oracle or ()), segmenter, build)
 
 
 @map_app.command("inspect")

@@ -6,10 +6,11 @@ import json
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
 from sbev.bundle import load_bundle
 from sbev.errors import ConfigError
-from sbev.io import atomic_write_json
+from sbev.io import atomic_write_json, read_json_object
 from sbev.labels import SBEV_CLASSES
 
 
@@ -22,6 +23,7 @@ def run_build(
     device: str,
     oracle: tuple[str, ...],
     segmenter: Path | None = None,
+    build: Path | None = None,
 ) -> None:
     try:
         from models.build import main
@@ -30,7 +32,15 @@ def run_build(
         raise ConfigError(
             f"map building needs the training extras (pip install 'sbev-localization[train]'): {exc}"
         ) from None
-    conf = resolve(preset, ablation=ablation, seed=seed, device=device, oracle=oracle, segmenter_config=segmenter)
+    settings = read_json_object(build, "build settings file") if build is not None else None
+    try:
+        conf = resolve(
+            preset, settings, ablation=ablation, seed=seed, device=device, oracle=oracle, segmenter_config=segmenter
+        )
+    except ValidationError as exc:  # the file's key, not the whole config's
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "build"
+        raise ConfigError(f"{build or 'map build'}: {where}: {first['msg']}") from None
     result = main(conf, drives, out)
     m, t = result["metrics"], result["timings_s"]
     print(

@@ -61,29 +61,13 @@ def sim_config(suite: Suite, spec: DriveSpec) -> SimConfig:
     )
 
 
-def _merged(base: dict, over: dict) -> dict:
-    """``over`` on ``base``, section by section at every depth."""
-    out = dict(base)
-    for key, value in over.items():
-        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-    return out
-
-
 def _build_conf(suite: Suite, ablation: str, oracle: tuple[str, ...], segmenter: Path | None):
     try:
         from models.config import resolve
     except ImportError as exc:
         raise ConfigError(f"sbev eval builds maps: install the training extras ({exc})") from None
-    from models.config import PRESETS, MapBuildConfig
-
-    overrides = dict(suite.build)
-    for key, value in suite.build.items():  # nested sections merge into the preset's (or the default), not replace it
-        field = MapBuildConfig.model_fields.get(key)
-        base = PRESETS.get(suite.preset, {}).get(key, None if field is None else field.default)
-        if isinstance(value, dict) and base is not None and hasattr(base, "model_dump"):
-            overrides[key] = _merged(base.model_dump(), value)
     return resolve(
-        suite.preset, **overrides, ablation=ablation, seed=suite.seed, oracle=oracle, segmenter_config=segmenter
+        suite.preset, suite.build, ablation=ablation, seed=suite.seed, oracle=oracle, segmenter_config=segmenter
     )
 
 

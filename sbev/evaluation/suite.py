@@ -6,13 +6,13 @@ ablations); everything else is optional with a default. Unknown keys are refused
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from sbev.errors import ConfigError
+from sbev.io import read_json_object
 from sbev.register import KeyframeCoarse
 from sbev.tracking import TrackConfig
 
@@ -115,12 +115,7 @@ class Suite(_Strict):
 def load_suite(path: Path) -> Suite:
     """Read and check a suite file; errors name the file and the key."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: suite file not found")
-    try:
-        raw = json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    raw = read_json_object(path, "suite file")
     try:
         return Suite.model_validate(raw)
     except ValidationError as exc:
