@@ -24,7 +24,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from sbev.bev import BevSpec
-from sbev.errors import SbevError
+from sbev.errors import SbevError, validation_message
 from sbev.register import FinePoseConfig
 from sbev.stereo import StereoConfig
 
@@ -298,8 +298,7 @@ def _validate(root: Path, source: Path) -> Bundle:
     try:
         m = Manifest.model_validate(raw)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        raise BundleError(f"{source}: manifest.json: {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+        raise BundleError(f"{source}: manifest.json: {validation_message(exc, '')}") from None
     present = {p.name for p in root.iterdir() if p.is_file() and p.name != "manifest.json"}
     if present != set(m.files):
         raise BundleError(f"{source}: files {sorted(present ^ set(m.files))} differ from the manifest's list")

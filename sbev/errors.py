@@ -8,6 +8,14 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def validation_message(exc, default: str = "input") -> str:
+    """``where: what`` of a pydantic ValidationError's first error (its location dotted, or
+    ``default`` where it has none), for the one-line messages the edges print."""
+    first = exc.errors()[0]
+    where = ".".join(map(str, first["loc"])) or default
+    return f"{where}: {first['msg']}"
+
+
 class SbevError(Exception):
     """Root of every error the core library raises on purpose."""
 

@@ -815,8 +815,7 @@ class KeyframeRefiner:
         # at its heading (their coarse pass is most of a tracked frame's time: 17 -> 12 ms a frame
         # on KITTI 00, raw lateral error +3 mm; the README's service section)
         self.coarse = coarse
-        # headings reach the node step's window when relocalizing, and offsets across relocalize_y_m;
-        # the near step passes its own window
+        # headings reach the node step's window when relocalizing, offsets across relocalize_y_m,
         # and along the road as far as a prior may widen it; each call passes its own window
         near_x = conf.search.search_x_m
         prior_x = max(near_x, conf.prior_search_x_m or near_x)

@@ -14,7 +14,7 @@ from google.protobuf.json_format import MessageToDict
 from pydantic import ValidationError
 
 from sbev.camera import StereoRig
-from sbev.errors import SbevError
+from sbev.errors import SbevError, validation_message
 from sbev.wire import SERVICE_NAME, messages
 from service.engine import Engine, FrameInput
 from service.errors import Invalid, ServiceError
@@ -41,8 +41,7 @@ def status_of(exc: Exception) -> tuple[grpc.StatusCode, str]:
     if isinstance(exc, SbevError):
         return grpc.StatusCode.INVALID_ARGUMENT, f"invalid_input: {exc}"
     if isinstance(exc, ValidationError):
-        first = exc.errors()[0]
-        return grpc.StatusCode.INVALID_ARGUMENT, f"invalid_input: {'.'.join(map(str, first['loc']))}: {first['msg']}"
+        return grpc.StatusCode.INVALID_ARGUMENT, f"invalid_input: {validation_message(exc, '')}"
     return grpc.StatusCode.INTERNAL, f"internal: {type(exc).__name__}"
 
 

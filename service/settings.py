@@ -9,6 +9,7 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from sbev.errors import validation_message
 from sbev.register import KeyframeCoarse
 from service.errors import SettingsError
 
@@ -90,6 +91,4 @@ def load_settings(**overrides) -> Settings:
     try:
         return Settings(**{k: v for k, v in overrides.items() if v is not None})
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(map(str, first["loc"])) or "settings"
-        raise SettingsError(f"setting {where}: {first['msg']}") from None
+        raise SettingsError(f"setting {validation_message(exc, 'settings')}") from None

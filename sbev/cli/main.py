@@ -13,7 +13,7 @@ from typing import Annotated
 import typer
 from pydantic import ValidationError
 
-from sbev.errors import SbevError
+from sbev.errors import SbevError, validation_message
 from sbev.register import KeyframeCoarse
 from service.errors import ServiceError
 
@@ -415,9 +415,7 @@ def main() -> None:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(1)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "input"
-        typer.echo(f"error: invalid setting {where}: {first['msg']}", err=True)
+        typer.echo(f"error: invalid setting {validation_message(exc)}", err=True)
         sys.exit(1)
     except SystemExit as exc:
         if exc.code != 130:  # typer's exit for a KeyboardInterrupt

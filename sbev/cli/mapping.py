@@ -9,7 +9,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from sbev.bundle import load_bundle
-from sbev.errors import ConfigError
+from sbev.errors import ConfigError, validation_message
 from sbev.io import atomic_write_json, read_json_object
 from sbev.labels import SBEV_CLASSES
 
@@ -38,9 +38,7 @@ def run_build(
             preset, settings, ablation=ablation, seed=seed, device=device, oracle=oracle, segmenter_config=segmenter
         )
     except ValidationError as exc:  # the file's key, not the whole config's
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "build"
-        raise ConfigError(f"{build or 'map build'}: {where}: {first['msg']}") from None
+        raise ConfigError(f"{build or 'map build'}: {validation_message(exc, 'build')}") from None
     result = main(conf, drives, out)
     m, t = result["metrics"], result["timings_s"]
     print(

@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from sbev.errors import ConfigError
+from sbev.errors import ConfigError, validation_message
 from sbev.io import read_json_object
 from sbev.register import KeyframeCoarse
 from sbev.tracking import TrackConfig
@@ -119,6 +119,4 @@ def load_suite(path: Path) -> Suite:
     try:
         return Suite.model_validate(raw)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "suite"
-        raise ConfigError(f"{path}: {where}: {first['msg']}") from None
+        raise ConfigError(f"{path}: {validation_message(exc, 'suite')}") from None
