@@ -27,6 +27,7 @@ from models.losses import node_contrastive
 from models.nets import AutoEncoder, Regressor, SegNet
 from sbev.bundle import write_bundle
 from sbev.camera import resize_nearest
+from sbev.dashes import PEAK_KEY, PERIOD_KEY, dash_period
 from sbev.datasets import open_drive
 from sbev.datasets.drive import Drive
 from sbev.errors import ConfigError, DatasetError, SbevError
@@ -327,6 +328,23 @@ def _keyframes(frames: Frames, conf: KeyframeConfig) -> np.ndarray:
     return np.array(keep, np.int64)
 
 
+def _windows_from_dashes(
+    conf: MapBuildConfig, keyframes: np.ndarray, poses_map: np.ndarray
+) -> tuple[MapBuildConfig, dict]:
+    """The config whose keyframe windows suit the dashes of the map's road (``KeyframeConfig.
+    windows_from_dashes``), and the metrics that say what was measured."""
+    kf_conf = conf.fine_pose.keyframes
+    if not kf_conf.windows_from_dashes or len(keyframes) == 0:
+        return conf, {}
+    found = dash_period(keyframes, poses_map, conf.bev, SBEV_CLASSES.id_of("lane_marking"))
+    if found is None:
+        return conf, {PERIOD_KEY: None}
+    widened = kf_conf.widened_for_dashes(found.period_m)
+    fine = conf.fine_pose.model_copy(update={"keyframes": widened})
+    metrics = {PERIOD_KEY: round(found.period_m, 3), PEAK_KEY: round(found.peak, 3)}
+    return conf.model_copy(update={"fine_pose": fine}), metrics
+
+
 def _train_autoencoder(
     sbev, frames: Frames, nodes_map: np.ndarray, average: np.ndarray, conf: MapBuildConfig, progress: bool
 ) -> AutoEncoder:
@@ -562,6 +580,8 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
         average = _node_frame_averages(sbev, frames, nodes_map, conf)
         np.save(staging / "node_average.npy", average.argmax(axis=-1).astype(np.uint8), allow_pickle=False)
         kf = _keyframes(frames, conf.fine_pose.keyframes)
+        conf, dash_metrics = _windows_from_dashes(conf, sbev[kf], frames.poses_map[kf])
+        metrics.update(dash_metrics)
         if len(kf):
             np.save(staging / "keyframes.npy", sbev[kf].astype(np.uint8), allow_pickle=False)
             np.save(staging / "keyframe_poses.npy", frames.poses_map[kf].astype(np.float64), allow_pickle=False)

@@ -181,9 +181,31 @@ class KeyframeConfig(BaseModel):
         description="the half-window along the road a tracker's prior may widen the near step's search to "
         "(where the prior is that uncertain); None: search.search_x_m, the near step's own",
     )
+    # The highway's 3 m windows (P / 4 of its 12 m dashes) had to be set in its suite; a user's road
+    # with other dashes had no way to get them. The build measures P from the keyframes themselves
+    # (sbev.dashes: the KITTI 00 route 5.9 m, the highway 12.0 m)
+    windows_from_dashes: bool = Field(
+        True,
+        description="the build measures the period P at which the map's dashed lane lines repeat and widens "
+        "prior_search_x_m and search.along_window_m to P / 4 (P to the half metre, at most relocalize_y_m) "
+        "where they are narrower; the bundle's metrics record P",
+    )
     max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
     max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
     cache_size: int = Field(64, ge=0, description="keyframe spectra kept (least recently used go)")
+
+    def widened_for_dashes(self, period_m: float) -> KeyframeConfig:
+        """This config with the windows along the road widened to a quarter of a dash period (never
+        narrowed: a window under P / 4 already lets the dashes decide). Painted periods are whole or
+        half metres; rounding to them keeps a map whose windows are already P / 4 exactly as it is."""
+        window = min(round(2.0 * period_m) / 8.0, self.relocalize_y_m)
+        prior = self.prior_search_x_m or self.search.search_x_m
+        update: dict = {}
+        if window > prior:
+            update["prior_search_x_m"] = window
+        if window > self.search.along_window_m:
+            update["search"] = self.search.model_copy(update={"along_window_m": window})
+        return self.model_copy(update=update) if update else self
 
 
 class FinePoseConfig(BaseModel):

@@ -137,12 +137,11 @@ def test_a_suites_build_overrides_merge_into_the_defaults_at_every_depth():
     assert keyframes.behind_first is True and keyframes.candidates == 1  # the highway's: the nearest behind
     assert conf.fine_pose.method == "register" and keyframes.fuse_share == 0.8  # the rest: defaults
     assert conf.augment.lateral_m == 3.5 and conf.augment.longitudinal_m == 1.5
-    # three deep: the near step's along window widened, its own window the keyframes' default
-    assert keyframes.prior_search_x_m == 3.0 and keyframes.search.along_window_m == 3.0
-    assert keyframes.search.search_x_m == 1.5 and keyframes.search.search_deg == 1.5
+    # the windows along the road are the build's to widen from the dashes it measures
+    assert keyframes.windows_from_dashes and keyframes.prior_search_x_m is None
+    assert keyframes.search.search_x_m == 1.5 and keyframes.search.along_window_m == 1.5
     kitti = _build_conf(load_suite(SUITES / "kitti00-weathers.json"), "base", (), None)
     assert kitti.fine_pose.keyframes.behind_first is False
-    assert kitti.fine_pose.keyframes.prior_search_x_m is None  # town dashes repeat every 6 m
 
 
 def test_vote_prefers_the_node_with_most_weight():

@@ -335,6 +335,8 @@ def test_inspect_and_segeval_commands(bundle_path, drive, tmp_path):
     r = sbev("map", "inspect", bundle_path, "--png", tmp_path / "map.png")
     assert "valid" in r.stdout and "nodes" in r.stdout and (tmp_path / "map.png").stat().st_size > 10000
     assert re.search(r"fine pose: register, \d+ keyframes", r.stdout) and "held-out node_accuracy" in r.stdout
+    # what the build measured of the road's dashes, and the windows it left
+    assert re.search(r"up to [\d.]+ m from a prior and [\d.]+ m by the dashes \(the build (measured|found)", r.stdout)
     fog = simulate(
         SimConfig(route="kitti00", seed=7, vehicle="V1", weather="fog", frames=20), tmp_path / "fog", progress=False
     )

@@ -9,6 +9,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from sbev.bundle import load_bundle
+from sbev.dashes import describe
 from sbev.errors import ConfigError, validation_message
 from sbev.io import atomic_write_json, read_json_object
 from sbev.labels import SBEV_CLASSES
@@ -71,9 +72,16 @@ def run_inspect(path: Path, png: Path | None) -> None:
     )
     method = m.fine_pose.method
     keyframes = bundle.keyframes()
+    kf = m.fine_pose.keyframes
     print(
         f"  fine pose: {method}"
-        + (f", {len(keyframes[0])} keyframes" if method == "register" and keyframes is not None else "")
+        + (
+            f", {len(keyframes[0])} keyframes, searched along the road up to "
+            f"{kf.prior_search_x_m or kf.search.search_x_m:g} m from a prior and {kf.search.along_window_m:g} m "
+            f"by the dashes" + (f" ({note})" if (note := describe(m.metrics)) else "")
+            if method == "register" and keyframes is not None
+            else ""
+        )
     )
     suffix = "" if method == "regressor" else f"_{method}"
     for key in ("node_accuracy", "mae_x_m", "mae_y_m", "mae_theta_deg", "raw_mae_long_m", "raw_mae_lat_m"):

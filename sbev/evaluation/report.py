@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sbev import dashes
 from sbev.bundle import Bundle
 from sbev.evaluation.suite import Suite
 from sbev.io import atomic_write_json, atomic_write_text
@@ -89,6 +90,11 @@ def shortfalls(suite: Suite, results: dict) -> list[str]:
     return notes
 
 
+def _dash_note(metrics: dict) -> str:
+    note = dashes.describe(metrics)
+    return f"; {note}" if note else ""
+
+
 def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) -> None:
     from sbev.evaluation.plots import plot_errors, plot_route
 
@@ -136,7 +142,7 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                 f"{suite.track.direct_max_sigma_deg:g}°, straight against the keyframes near its prediction "
                 f"(within {suite.track.prior_window_sigmas:g} of its sigmas, at most "
                 f"{kf.prior_search_x_m or kf.search.search_x_m:g} m along the road; dashes and posts searched "
-                f"{kf.search.along_window_m:g} m around the optimum). "
+                f"{kf.search.along_window_m:g} m around the optimum{_dash_note(bundle.manifest.metrics)}). "
                 "Table II relocalizes over the true node's keyframes"
                 if bundle.manifest.keyframes
                 else ""
