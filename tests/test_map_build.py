@@ -439,11 +439,12 @@ def test_build_settings_merge_into_the_preset_at_every_depth():
     assert kf.search.search_x_m == 1.5 and kf.candidates == 2  # the keyframes' own defaults, not RegisterConfig's
 
 
-def test_map_build_takes_its_settings_from_a_file_and_names_a_bad_one(tmp_path, monkeypatch):
+def test_map_build_takes_its_settings_from_a_file_and_names_a_bad_one(tmp_path, monkeypatch, capsys):
     from sbev.cli.mapping import run_build
 
     built = {}
     metrics = {"heldout_frames": 1, "node_accuracy": 1.0, "mae_x_m": 0.0, "mae_y_m": 0.0, "mae_theta_deg": 0.0}
+    metrics["dash_period_m"] = 12.0
 
     def build(conf, drives, out):  # stands in for training: what reached it is the point
         built["conf"] = conf
@@ -455,6 +456,7 @@ def test_map_build_takes_its_settings_from_a_file_and_names_a_bad_one(tmp_path, 
     run_build([tmp_path], tmp_path / "m.tar.gz", "tiny", "base", 0, "cpu", (), None, settings)
     kf = built["conf"].fine_pose.keyframes
     assert kf.behind_first is True and kf.candidates == 1 and kf.fuse_share == 0.8
+    assert "the build measured the dashes repeating every 12.0 m" in capsys.readouterr().out
     for text, message in (
         (None, "build settings file not found"),
         ("{", "not valid JSON"),

@@ -47,6 +47,7 @@ def run_build(
         f"{result['frames']} frames, built in {t['total_s']:.0f} s\n"
         f"held-out {m['heldout_frames']} frames: node accuracy {m['node_accuracy'] * 100:.1f} %, "
         f"x {m['mae_x_m']:.2f} m, y {m['mae_y_m']:.2f} m, theta {m['mae_theta_deg']:.2f} deg (given the true node)"
+        + (f"\n{note} (sbev map inspect prints the windows it set)" if (note := describe(m)) else "")
     )
 
 
