@@ -194,14 +194,19 @@ class KeyframeConfig(BaseModel):
     max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
     cache_size: int = Field(64, ge=0, description="keyframe spectra kept (least recently used go)")
 
+    @property
+    def prior_window_m(self) -> float:
+        """How far along the road a prior's window may reach: ``prior_search_x_m``, never under
+        the near step's own ``search.search_x_m``."""
+        return max(self.search.search_x_m, self.prior_search_x_m or self.search.search_x_m)
+
     def widened_for_dashes(self, period_m: float) -> KeyframeConfig:
         """This config with the windows along the road widened to a quarter of a dash period (never
         narrowed: a window under P / 4 already lets the dashes decide). Painted periods are whole or
         half metres; rounding to them keeps a map whose windows are already P / 4 exactly as it is."""
         window = min(round(2.0 * period_m) / 8.0, self.relocalize_y_m)
-        prior = self.prior_search_x_m or self.search.search_x_m
         update: dict = {}
-        if window > prior:
+        if window > self.prior_window_m:
             update["prior_search_x_m"] = window
         if window > self.search.along_window_m:
             update["search"] = self.search.model_copy(update={"along_window_m": window})
@@ -839,8 +844,7 @@ class KeyframeRefiner:
         self.coarse = coarse
         # headings reach the node step's window when relocalizing, offsets across relocalize_y_m,
         # and along the road as far as a prior may widen it; each call passes its own window
-        near_x = conf.search.search_x_m
-        prior_x = max(near_x, conf.prior_search_x_m or near_x)
+        near_x, prior_x = conf.search.search_x_m, conf.prior_window_m
         search = conf.search.model_copy(
             update={
                 "search_x_m": prior_x,

@@ -78,7 +78,7 @@ def run_inspect(path: Path, png: Path | None) -> None:
         f"  fine pose: {method}"
         + (
             f", {len(keyframes[0])} keyframes, searched along the road up to "
-            f"{kf.prior_search_x_m or kf.search.search_x_m:g} m from a prior and {kf.search.along_window_m:g} m "
+            f"{kf.prior_window_m:g} m from a prior and {kf.search.along_window_m:g} m "
             f"by the dashes" + (f" ({note})" if (note := describe(m.metrics)) else "")
             if method == "register" and keyframes is not None
             else ""

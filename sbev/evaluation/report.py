@@ -141,7 +141,7 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                 f"{suite.track.direct_max_sigma_m:g} m and its heading sigma below "
                 f"{suite.track.direct_max_sigma_deg:g}°, straight against the keyframes near its prediction "
                 f"(within {suite.track.prior_window_sigmas:g} of its sigmas, at most "
-                f"{kf.prior_search_x_m or kf.search.search_x_m:g} m along the road; dashes and posts searched "
+                f"{kf.prior_window_m:g} m along the road; dashes and posts searched "
                 f"{kf.search.along_window_m:g} m around the optimum{_dash_note(bundle.manifest.metrics)}). "
                 "Table II relocalizes over the true node's keyframes"
                 if bundle.manifest.keyframes
