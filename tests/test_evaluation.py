@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from sbev.errors import ConfigError
+from sbev.evaluation.cache import drive_key, sim_key
 from sbev.evaluation.suite import load_suite
 from sbev.localizer import nodes_in_prior, vote_nodes
 from sbev.routes import read_tum
+from sbev.sim.scene import SIM_REVISION, SimConfig
 from tests.test_cli import sbev
 
 SUITES = Path(__file__).resolve().parents[1] / "suites"
@@ -22,6 +24,16 @@ def tiny_eval(tmp_path_factory):
     r = sbev("eval", str(SUITES / "tiny.json"), "--out", str(out), "--workers", "2", "--cache", str(cache))
     assert r.returncode == 0, r.stderr
     return cache, out, r
+
+
+def test_a_drive_is_keyed_by_its_config_and_the_simulator_revision(tmp_path):
+    """A drive an older simulator drew is never taken for the one this simulator would draw."""
+    config = SimConfig(route="kitti00", seed=1, frames=2).model_dump()
+    for name, meta in (("old", {"config": config}), ("new", {"config": config, "revision": SIM_REVISION})):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "sim.json").write_text(json.dumps(meta))
+    assert drive_key(tmp_path / "new") == sim_key(config)  # where simulated_drive looks for it
+    assert drive_key(tmp_path / "old") == sim_key(config, 1) != sim_key(config)
 
 
 def test_tiny_suite_end_to_end(tiny_eval):

@@ -10,9 +10,14 @@ from scipy.spatial import cKDTree
 
 from sbev.datasets import open_drive
 from sbev.errors import ConfigError, SbevError
+from sbev.geometry import wrap_angle
+from sbev.routes import Route
+from sbev.sim.centreline import build_centreline
 from sbev.sim.classes import DYNAMIC, wid
 from sbev.sim.run import simulate
-from sbev.sim.scene import Scene, SimConfig
+from sbev.sim.scene import SIM_REVISION, Scene, SimConfig
+from sbev.sim.vehicle import lateral_clock_s, plan_drive
+from sbev.sim.world import WorldConfig
 from sbev.stereo import StereoMatcher
 
 BASE = dict(route="kitti00", seed=7, resolution="half")
@@ -63,6 +68,7 @@ def test_reader_reads_what_the_writer_wrote(tmp_path):
     assert np.allclose(drive.ins.speed_mps, scene.plan.speed_mps, atol=0.5)
     meta = json.loads((drive.root / "sim.json").read_text())
     assert meta["config"]["seed"] == 7 and meta["world"]["kind"] == "urban"
+    assert meta["revision"] == SIM_REVISION
 
 
 def test_weather_changes_pixels_not_labels_or_depth():
@@ -171,6 +177,34 @@ def test_routes_procedural_and_from_files(tmp_path):
     left, right = robot.render_frame(10)
     assert left.rgb.shape == (robot.sim_rig.rig.height_px, robot.sim_rig.rig.width_px, 3)
     assert (left.cls == wid("Sidewalk")).mean() > 0.05
+
+
+def _stop_and_go_route(stop_s: float = 20.0) -> Route:
+    """A straight road driven at 8 m/s, with a stop of ``stop_s`` after 40 m."""
+    t = np.arange(0.0, 30.0 + stop_s, 0.1)
+    x = 8.0 * (np.minimum(t, 5.0) + np.maximum(t - 5.0 - stop_s, 0.0))
+    poses = np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+    return Route("stop-and-go", poses, t, np.zeros(2))
+
+
+def test_a_stopped_car_keeps_still_and_a_moving_one_wanders():
+    """Wander runs on distance: at a standstill the car neither drifts sideways nor turns (on a
+    time clock it swung its heading by tens of degrees while creeping), and at constant speed
+    it wanders as before, on the clock of time itself."""
+    cl = build_centreline(_stop_and_go_route(), step_m=1.0)
+    world = WorldConfig.preset("urban")
+    plan = plan_drive(cl, world, 7, "V2", world.lane_offset_m(0), None, 0.0, None, None, wander_m=0.15)
+    stopped = plan.speed_mps < 0.05
+    assert stopped.sum() > 100  # the 20 s stop is in the drive
+    heading_off_deg = np.degrees(np.abs(wrap_angle(plan.poses_map[:, 2] - cl.at(plan.s_m)[1])))
+    assert heading_off_deg[stopped].max() < 0.5  # creeping 1 m in the 20 s: the route has no finer stop
+    assert np.ptp(plan.offset_m[stopped]) < 0.01  # (on the time clock: 0.47 m)
+    moving = plan.speed_mps > 7.0
+    assert np.ptp(plan.offset_m[moving]) > 0.05  # the wander itself is still there
+    assert heading_off_deg[moving].max() < 5.0
+    # at constant speed the distance clock is the time
+    s = np.arange(50) * 0.8
+    np.testing.assert_allclose(lateral_clock_s(s, np.diff(s), 0.1), np.arange(50) * 0.1)
 
 
 def test_bad_configurations_are_refused():

@@ -19,7 +19,7 @@ from sbev.datasets import open_drive
 from sbev.errors import ConfigError
 from sbev.io import atomic_write_json
 from sbev.pipeline import PIPELINE_REVISION, drive_sbev_array
-from sbev.sim.scene import SimConfig
+from sbev.sim.scene import SIM_REVISION, SimConfig
 
 CACHE_VERSION = 1  # bump when what a key produces changes
 
@@ -33,12 +33,18 @@ def key_of(*parts: object) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
+def sim_key(config: dict, revision: int = SIM_REVISION) -> str:
+    """A simulated drive's identity: its configuration and the simulator revision that drew it."""
+    return key_of("sim", revision, config)
+
+
 def drive_key(path: Path) -> str:
     """A drive's identity: its sim.json when simulated, else its path and file stamps."""
     path = Path(path)
     sim = path / "sim.json"
     if sim.is_file():
-        return key_of("sim", json.loads(sim.read_text())["config"])
+        meta = json.loads(sim.read_text())
+        return sim_key(meta["config"], meta.get("revision", 1))  # drives from before revisions: 1
     stamps = [(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(path.iterdir()) if p.is_file()]
     return key_of("drive", str(path.resolve()), stamps)
 
@@ -47,7 +53,7 @@ def simulated_drive(cache: Path, config: SimConfig, workers: int, progress: bool
     """The drive for ``config``, rendered only if not cached."""
     from sbev.sim.run import simulate
 
-    out = cache / "drives" / key_of("sim", config.model_dump())
+    out = cache / "drives" / sim_key(config.model_dump())
     if (out / "sim.json").is_file():
         return out
     if out.exists():  # an interrupted render of an older layout: start over

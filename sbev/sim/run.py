@@ -14,7 +14,7 @@ from sbev.datasets.vkitti2 import VKitti2Writer, write_frame_files
 from sbev.io import atomic_write_text
 from sbev.provenance import software
 from sbev.sim.classes import WORLD_COLORS
-from sbev.sim.scene import Scene, SimConfig, class_rgb
+from sbev.sim.scene import SIM_REVISION, Scene, SimConfig, class_rgb
 from sbev.sim.vehicle import simulate_gnss, simulate_ins
 
 _worker_scene: Scene | None = None
@@ -78,6 +78,7 @@ def simulate(config: SimConfig, out: Path, workers: int = 1, progress: bool = Tr
             json.dumps(
                 {
                     "config": config.model_dump(),
+                    "revision": SIM_REVISION,
                     "world": scene.world.config.model_dump(),
                     "route": scene.route.name,
                     "route_origin_m": np.asarray(scene.route.origin_m).tolist(),

@@ -21,6 +21,9 @@ from sbev.sim.weather import WEATHERS, weather
 from sbev.sim.world import World, WorldConfig, build_world
 
 CELL_M = 0.1
+# Bump when one SimConfig comes to render a different drive; sim.json records it and the eval
+# cache keys on it (2: wander and lane changes on a distance clock, so a stopped car keeps still).
+SIM_REVISION = 2
 
 
 class SimConfig(BaseModel):

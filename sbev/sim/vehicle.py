@@ -68,15 +68,16 @@ def plan_drive(
         raise ConfigError("the drive is shorter than two frames: check --start-m, --length-m and --frames")
     s = s[: n + 1]
     t = np.arange(n + 1) * dt
+    clock_s = lateral_clock_s(s, step[:n], dt)
     offset = np.full(n + 1, base_offset_m)
     for amp, (lo, hi) in ((wander_m, (12, 30)), (wander_m * 0.6, (5, 12)), (wander_m * 0.3, (2, 5))):
-        offset += amp * np.sin(2 * np.pi * t / rng.uniform(lo, hi) + rng.uniform(0, 2 * np.pi))
+        offset += amp * np.sin(2 * np.pi * clock_s / rng.uniform(lo, hi) + rng.uniform(0, 2 * np.pi))
     if lane_changes and lane is not None and world.lanes > 1:
         current = lane
-        for when in np.sort(rng.uniform(0.15, 0.85, 2)) * t[-1]:
+        for when in np.sort(rng.uniform(0.15, 0.85, 2)) * clock_s[-1]:
             target = current + (1 if current == 0 else -1 if current == world.lanes - 1 else int(rng.choice([-1, 1])))
             shift = world.lane_offset_m(target) - world.lane_offset_m(current)
-            ramp = np.clip((t - when) / 4.0, 0.0, 1.0)
+            ramp = np.clip((clock_s - when) / 4.0, 0.0, 1.0)
             offset += shift * (1 - np.cos(np.pi * ramp)) / 2
             current = target
     xy, heading, normal = cl.at(s)
@@ -88,6 +89,15 @@ def plan_drive(
     speed = np.linalg.norm(np.diff(pos, axis=0), axis=1) / dt
     yaw_rate = wrap_angle(np.diff(yaw)) / dt
     return DrivePlan(t[:n], s[:n], offset[:n], poses[:n], speed[:n], yaw_rate[:n])
+
+
+def lateral_clock_s(s_m: np.ndarray, steps_m: np.ndarray, dt_s: float) -> np.ndarray:
+    """The clock that wander and lane changes run on: distance driven over the drive's median
+    speed. A car standing at a light neither drifts sideways nor turns on the spot (on a time
+    clock it did: sideways motion over a creeping speed is a heading swing of tens of degrees),
+    and at constant speed this clock is the time itself."""
+    pace_mps = max(float(np.median(steps_m)) / dt_s, 0.5)
+    return (s_m - s_m[0]) / pace_mps
 
 
 def simulate_gnss(plan: DrivePlan, seed: int, vehicle: str) -> GnssFixes:
