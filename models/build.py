@@ -111,11 +111,25 @@ def _load_drives(paths: list[Path]) -> list[Drive]:
                 f"{d.root}: its camera ({r.width_px}x{r.height_px}, fx {r.fx_px:.1f}, b {r.baseline_m:.3f} m) "
                 f"differs from {drives[0].root}'s; map one rig at a time"
             )
-    # read one image of each to fail on unreadable data now, not hours into training
+    _check_labelled(drives)
+    return drives
+
+
+def _check_labelled(drives: list[Drive]) -> None:
+    """Read one image of each to fail on unreadable data now, not hours into training."""
     for d in drives:
         d.left_rgb(0), d.right_rgb(len(d) - 1)
         if getattr(d, "gt_label_image", None) is None or d.gt_label_image(0) is None:
             raise BuildError(f"{d.root}: no class segmentation images to train the segmenter on")
+
+
+def _load_segmenter_drives(paths: list[Path], conf: MapBuildConfig) -> list[Drive]:
+    """Drives that only train the segmenter: any rig (the cameras a map will serve), no poses needed."""
+    if paths and ("labels" in conf.oracle or conf.segmenter_config is not None):
+        how = "the labels oracle" if "labels" in conf.oracle else "a given segmenter"
+        raise ConfigError(f"segmenter drives train the map's own segmenter, but this build uses {how}")
+    drives = [open_drive(p) for p in paths]
+    _check_labelled(drives)
     return drives
 
 
@@ -174,17 +188,23 @@ def _export(model: nn.Module, example: torch.Tensor, path: Path, in_name: str, o
 
 
 def _train_segmenter(
-    drives, frames: Frames, conf: MapBuildConfig, staging: Path, progress: bool
+    drives, frames: Frames, conf: MapBuildConfig, staging: Path, progress: bool, extra: list[Drive] = ()
 ) -> tuple[OnnxSegmenterConfig, dict]:
+    """At most ``max_frames`` of the mapping drives' training frames, evenly spaced, and as many
+    again of ``extra`` (segmenter drives): the map's own view is learnt as well as without them."""
     c = conf.segmenter
     h, w = c.input_hw
-    ids = np.nonzero(frames.train)[0]
-    ids = ids[np.linspace(0, len(ids) - 1, min(c.max_frames, len(ids))).astype(int)]
+
+    def spread(pool: list) -> list:
+        return [pool[k] for k in np.linspace(0, len(pool) - 1, min(c.max_frames, len(pool))).astype(int)]
+
+    picked = spread([(drives[frames.drive[i]], int(frames.index[i])) for i in np.nonzero(frames.train)[0]])
+    if extra:
+        picked += spread([(d, j) for d in extra for j in range(len(d))])
     images, labels = [], []
-    for i in _bar(ids, "segmenter data", progress, unit="frame"):
-        d = drives[frames.drive[i]]
-        images.append(cv2.resize(d.left_rgb(int(frames.index[i])), (w, h), interpolation=cv2.INTER_AREA))
-        labels.append(resize_nearest(d.gt_class_ids(int(frames.index[i])), w, h))
+    for d, j in _bar(picked, "segmenter data", progress, unit="frame"):
+        images.append(cv2.resize(d.left_rgb(j), (w, h), interpolation=cv2.INTER_AREA))
+        labels.append(resize_nearest(d.gt_class_ids(j), w, h))
     images, labels = np.stack(images), np.stack(labels)
     net = SegNet(NUM_CLASSES, c.width, c.input_norm).to(_DEVICE)
     opt = torch.optim.Adam(net.parameters(), lr=c.lr)
@@ -220,7 +240,12 @@ def _train_segmenter(
         mapping={"empty": None, **{n: n for n in names[1:]}},
         intra_op_threads=conf.threads,
     )
-    return seg_conf, {"segmenter_onnx_max_abs_diff": diff, "segmenter_train_frames": int(len(images))}
+    extra_frames = min(c.max_frames, sum(len(d) for d in extra))
+    return seg_conf, {
+        "segmenter_onnx_max_abs_diff": diff,
+        "segmenter_train_frames": int(len(images)),
+        "segmenter_extra_frames": int(extra_frames),
+    }
 
 
 def _external_segmenter(config_path: Path, staging: Path, threads: int) -> tuple[OnnxSegmenterConfig, dict]:
@@ -538,8 +563,15 @@ def _evaluate(
     return metrics, covariances
 
 
-def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: bool = True) -> dict:
-    """Build a bundle; returns its metrics and timings."""
+def main(
+    conf: MapBuildConfig,
+    drive_paths: list[Path],
+    out: Path,
+    progress: bool = True,
+    segmenter_drive_paths: list[Path] = (),
+) -> dict:
+    """Build a bundle; returns its metrics and timings. ``segmenter_drive_paths``: labelled drives
+    (any rig) that only train the segmenter, e.g. a robot's when the map is driven by a car."""
     import faiss
 
     global _DEVICE
@@ -552,6 +584,7 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     drives = _load_drives([Path(p) for p in drive_paths])
+    segmenter_drives = _load_segmenter_drives([Path(p) for p in segmenter_drive_paths], conf)
     frames, topo = _frames(drives, conf)
     nodes_map = topo.nodes_map
     scale = conf.topo_translation_m
@@ -569,7 +602,7 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
             seg_conf, seg_spec = _external_segmenter(conf.segmenter_config, staging, conf.threads)
             segmenter = OnnxSegmenter(seg_conf)
         else:
-            seg_conf, seg_metrics = _train_segmenter(drives, frames, conf, staging, progress)
+            seg_conf, seg_metrics = _train_segmenter(drives, frames, conf, staging, progress, segmenter_drives)
             metrics.update(seg_metrics)
             segmenter = OnnxSegmenter(seg_conf)
         timings["segmenter_s"] = time.perf_counter() - t
@@ -675,6 +708,7 @@ def main(conf: MapBuildConfig, drive_paths: list[Path], out: Path, progress: boo
                 "pose_scale_m": scale,
                 "covariance_frame": "vehicle (long, lat, theta)",
                 "drives": [str(p) for p in drive_paths],
+                "segmenter_drives": [str(p) for p in segmenter_drive_paths],
                 "rig": drives[0].rig.model_dump(),
                 "software": software(),
             },

@@ -47,3 +47,20 @@ def test_ctrl_c_stops_everything_cleanly(tiny_bundle, tmp_path):
     out = "".join(lines) + rest
     assert proc.returncode == 0, out[-3000:]
     assert "Ctrl-C: stopping" in out and "server stopped (exit 0)" in out
+
+
+def test_the_demo_segmenter_drives_see_neither_a_client_weather_nor_its_stretch():
+    from sbev.cli.demo import _map_drive_config, _segmenter_drive_configs, demo_clients
+    from sbev.sim.rigs import sim_rig
+
+    clients = [c.sim for c in demo_clients(300)]
+    seg = _segmenter_drive_configs()
+    assert {c.rig for c in seg} == {c.rig for c in clients} - {_map_drive_config(1000.0).rig}  # the other cameras
+    for s in seg:
+        assert s.weather == _map_drive_config(1000.0).weather and s.weather not in {c.weather for c in clients}
+        for c in clients:
+            top = sim_rig(c.rig, c.resolution).max_speed_mps
+            if c.rig == s.rig and top is not None:  # each drive's stretch of route at its top speed
+                client_m = (c.start_m, c.start_m + c.frames / c.fps * top)
+                seg_m = (s.start_m, s.start_m + s.frames / s.fps * top)
+                assert seg_m[0] > client_m[1] or seg_m[1] < client_m[0]

@@ -36,6 +36,33 @@ def test_a_drive_is_keyed_by_its_config_and_the_simulator_revision(tmp_path):
     assert drive_key(tmp_path / "old") == sim_key(config, 1) != sim_key(config)
 
 
+def test_a_map_is_keyed_by_its_segmenter_drives_too(tmp_path, monkeypatch):
+    """A bundle whose segmenter learned from other drives is never taken for one that did not, and the
+    key of a bundle built without any is what it was."""
+    pytest.importorskip("torch")
+    import models.build as build_mod
+    from models.build import BUILD_REVISION, stereo_config
+    from models.config import resolve
+    from sbev.evaluation.cache import build_map, key_of
+
+    built = []
+    monkeypatch.setattr(build_mod, "main", lambda conf, d, out, progress, segmenter_drive_paths: built.append(
+        (out, segmenter_drive_paths)) or out.write_bytes(b"bundle"))  # fmt: skip
+    drives = []
+    for name in ("car", "robot"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "sim.json").write_text(json.dumps({"config": {"name": name}, "revision": SIM_REVISION}))
+        drives.append(tmp_path / name)
+    conf = resolve("tiny")
+    plain = build_map(tmp_path / "cache", conf, drives[:1], False)
+    taught = build_map(tmp_path / "cache", conf, drives[:1], False, drives[1:])
+    assert plain != taught and built == [(plain, []), (taught, drives[1:])]
+    old = key_of("bundle", BUILD_REVISION, json.loads(conf.model_dump_json()), stereo_config(conf).model_dump(),
+                 [drive_key(drives[0])])  # fmt: skip
+    assert plain.name == f"{old}.tar.gz"
+    assert build_map(tmp_path / "cache", conf, drives[:1], False, drives[1:]) == taught and len(built) == 2  # cached
+
+
 def test_tiny_suite_end_to_end(tiny_eval):
     cache, out, r = tiny_eval
     results = json.loads((out / "results.json").read_text())

@@ -14,7 +14,7 @@ from models.build import BuildError, main, split_frames
 from models.config import resolve
 from sbev.bundle import BundleError, load_bundle
 from sbev.datasets import open_drive
-from sbev.errors import BevError
+from sbev.errors import BevError, ConfigError
 from sbev.geometry import angle_diff, se2_relative
 from sbev.localizer import Localizer, prior_window
 from sbev.pipeline import drive_sbevs
@@ -172,6 +172,29 @@ def test_builder_refuses_bad_input_early(drive, tmp_path):
     with pytest.raises(BuildError, match="segmentation"):
         main(resolve("tiny"), [nolabels], tmp_path / "x.tar.gz", progress=False)
     assert not (tmp_path / "x.tar.gz").exists()
+
+
+def test_a_segmenter_drive_of_another_rig_trains_the_segmenter_only(drive, bundle_path, tmp_path):
+    robot = simulate(SimConfig(route="kitti00", seed=7, rig="robot", frames=12), tmp_path / "robot", progress=False)
+    with pytest.raises(ConfigError, match="labels oracle"):  # refused before any training
+        main(resolve("tiny", oracle=("labels",)), [drive], tmp_path / "x.tar.gz", segmenter_drive_paths=[robot])
+    nolabels = tmp_path / "nolabels"
+    shutil.copytree(robot, nolabels)
+    shutil.rmtree(nolabels / "frames" / "classSegmentation")
+    with pytest.raises(BuildError, match="segmentation"):
+        main(resolve("tiny"), [drive], tmp_path / "x.tar.gz", segmenter_drive_paths=[nolabels])
+    assert not (tmp_path / "x.tar.gz").exists()
+    out = tmp_path / "m.tar.gz"
+    sbev("map", "build", drive, "--out", out, "--preset", "tiny", "--segmenter-drive", robot)  # its camera: allowed
+    m = load_bundle(out).manifest
+    assert m.training["segmenter_drives"] == [str(robot)] and m.training["drives"] == [str(drive)]
+    # the car's frames as many as without the robot (tiny: at most 100), the robot's 12 on top
+    car = min(resolve("tiny").segmenter.max_frames, int(split_frames([drive], resolve("tiny")).train.sum()))
+    assert m.metrics["segmenter_extra_frames"] == 12
+    assert m.metrics["segmenter_train_frames"] == car + 12
+    assert m.nodes == load_bundle(bundle_path).manifest.nodes  # the map is the car's drive's alone
+    r = sbev("map", "inspect", out, "--png", tmp_path / "m.png")
+    assert "also trained on 12 frames of 1 segmenter drive(s)" in r.stdout
 
 
 def extracted(bundle_path, tmp_path):
@@ -446,8 +469,8 @@ def test_map_build_takes_its_settings_from_a_file_and_names_a_bad_one(tmp_path, 
     metrics = {"heldout_frames": 1, "node_accuracy": 1.0, "mae_x_m": 0.0, "mae_y_m": 0.0, "mae_theta_deg": 0.0}
     metrics["dash_period_m"] = 12.0
 
-    def build(conf, drives, out):  # stands in for training: what reached it is the point
-        built["conf"] = conf
+    def build(conf, drives, out, segmenter_drive_paths=()):  # stands in for training: what reached it is the point
+        built["conf"], built["segmenter_drives"] = conf, segmenter_drive_paths
         return {"metrics": metrics, "timings_s": {"total_s": 0.0}, "nodes": 1, "frames": 1}
 
     monkeypatch.setattr(build_mod, "main", build)

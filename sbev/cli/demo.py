@@ -1,7 +1,8 @@
 """``sbev demo`` (``make demo``): from nothing to a live localization service driven by two clients.
 
 1. the demo map: the synthetic world on the real KITTI 00 route, 1 km mapped once in clear weather
-   (``demo`` preset), built only when not cached;
+   (``demo`` preset), its segmenter also taught a robot's view on another stretch of sidewalk, built
+   only when not cached;
 2. ``sbev serve`` (HTTP and gRPC, in-memory sessions) with the live map page at ``/``;
 3. two simulated clients at real-time speed, in weathers the map never saw: a car over HTTP in fog
    and a delivery robot on the sidewalk over gRPC in rain;
@@ -47,6 +48,12 @@ def _map_drive_config(length_m: float) -> SimConfig:
     return SimConfig(**WORLD, vehicle="V1", weather="clone", length_m=length_m)
 
 
+def _segmenter_drive_configs() -> list[SimConfig]:
+    """What the segmenter learns besides the map's car: a robot on the sidewalk, in the map's clear
+    weather, 400 m further along the route than the robot client's drive (no rain, not its place)."""
+    return [SimConfig(**WORLD, vehicle="R2", rig="robot", weather="clone", start_m=500.0, frames=600)]
+
+
 def bench_drive(cache: Path, frames: int, workers: int) -> Path:
     """``sbev bench service``'s default drive: a car of the demo world (the demo map's), cached."""
     return simulated_drive(
@@ -64,7 +71,8 @@ def demo_map(cache: Path, preset: str, length_m: float, workers: int) -> Path:
         raise ConfigError(f"building the demo map needs the training extras ({exc}); or pass --map") from None
     t = time.perf_counter()
     drive = simulated_drive(cache, _map_drive_config(length_m), workers, True)
-    bundle = build_map(cache, resolve(preset, threads=workers), [drive], progress=True)
+    seg_drives = [simulated_drive(cache, c, workers, True) for c in _segmenter_drive_configs()]
+    bundle = build_map(cache, resolve(preset, threads=workers), [drive], True, seg_drives)
     print(f"demo map ready in {time.perf_counter() - t:.0f} s: {bundle}")
     return bundle
 

@@ -54,11 +54,20 @@ def map_build_cmd(
             "section (a highway's: suites/highway.json)"
         ),
     ] = None,
+    segmenter_drive: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="a labelled drive that only trains the segmenter, of any rig the map will serve, e.g. a robot's "
+            "for a map driven by a car (repeatable)"
+        ),
+    ] = None,
 ) -> None:
     """Train the segmenter, autoencoder, index and regressor on drives; write a validated bundle."""
     from sbev.cli.mapping import run_build
 
-    run_build(drives, out, preset, ablation, seed, device, tuple(oracle or ()), segmenter, build)
+    run_build(
+        drives, out, preset, ablation, seed, device, tuple(oracle or ()), segmenter, build, list(segmenter_drive or ())
+    )
 
 
 @map_app.command("inspect")

@@ -25,6 +25,7 @@ def run_build(
     oracle: tuple[str, ...],
     segmenter: Path | None = None,
     build: Path | None = None,
+    segmenter_drives: list[Path] = (),
 ) -> None:
     try:
         from models.build import main
@@ -40,7 +41,7 @@ def run_build(
         )
     except ValidationError as exc:  # the file's key, not the whole config's
         raise ConfigError(f"{build or 'map build'}: {validation_message(exc, 'build')}") from None
-    result = main(conf, drives, out)
+    result = main(conf, drives, out, segmenter_drive_paths=segmenter_drives)
     m, t = result["metrics"], result["timings_s"]
     print(
         f"wrote {out} ({out.stat().st_size / 1e6 if out.is_file() else 0:.1f} MB): {result['nodes']} nodes, "
@@ -67,10 +68,13 @@ def run_inspect(path: Path, png: Path | None) -> None:
         f"  {len(m.nodes)} nodes ({m.topo['translation_m']:g} m / {m.topo['heading_deg']:g} deg), "
         f"index {m.faiss_rows} rows x {m.embedding_dim} dims, {per_node.min()}-{per_node.max()} rows per node"
     )
+    taught = m.training.get("segmenter_drives") or []
     print(
-        f"  segmenter: {'ONNX' if m.segmenter else 'none (ground-truth labels)'}; "
-        f"preset {m.training.get('preset')}, ablation {m.training.get('ablation')}"
-    )
+        f"  segmenter: {'ONNX' if m.segmenter else 'none (ground-truth labels)'}"
+        + (f", also trained on {m.metrics.get('segmenter_extra_frames')} frames of {len(taught)} segmenter drive(s)"
+           if taught else "")
+        + f"; preset {m.training.get('preset')}, ablation {m.training.get('ablation')}"
+    )  # fmt: skip
     method = m.fine_pose.method
     keyframes = bundle.keyframes()
     kf = m.fine_pose.keyframes

@@ -99,16 +99,18 @@ def bundle_sbevs(
     return rasters, ms
 
 
-def build_map(cache: Path, conf, drives: list[Path], progress: bool) -> Path:
-    """The bundle for ``conf`` on ``drives``, built only when not cached."""
+def build_map(cache: Path, conf, drives: list[Path], progress: bool, segmenter_drives: list[Path] = ()) -> Path:
+    """The bundle for ``conf`` on ``drives`` (and ``segmenter_drives``), built only when not cached."""
     from models.build import BUILD_REVISION, stereo_config
     from models.build import main as build
 
     # the stereo settings too: their defaults are code, not config, and make every S-BEV of the map
     stereo = stereo_config(conf).model_dump()
-    key = key_of("bundle", BUILD_REVISION, json.loads(conf.model_dump_json()), stereo, [drive_key(p) for p in drives])
-    out = cache / "bundles" / f"{key}.tar.gz"
+    parts = ["bundle", BUILD_REVISION, json.loads(conf.model_dump_json()), stereo, [drive_key(p) for p in drives]]
+    if segmenter_drives:  # a key part only when given, so bundles cached without any keep their keys
+        parts.append({"segmenter_drives": [drive_key(p) for p in segmenter_drives]})
+    out = cache / "bundles" / f"{key_of(*parts)}.tar.gz"
     if not out.is_file():
         out.parent.mkdir(parents=True, exist_ok=True)
-        build(conf, drives, out, progress=progress)
+        build(conf, drives, out, progress=progress, segmenter_drive_paths=list(segmenter_drives))
     return out
