@@ -140,6 +140,9 @@ def test_localize_writes_a_tum_trajectory(tiny_eval, tmp_path):
         (lambda s: s["tests"].append({"name": "y", "split_of": 0, "vehicle": "V9"}), "either split_of"),
         (lambda s: s["tests"].append({"name": "fog", "vehicle": "V9"}), "unique"),
         (lambda s: s.update(ablations=["base", "nope"]), "ablations"),
+        (lambda s: s["map"][0].update(rig="robot"), "map drive 0: rig robot"),
+        (lambda s: s["tests"][0].update(rig="robot"), "same-run test"),
+        (lambda s: s["tests"][1].update(rig="drone"), "rig"),
     ],
 )
 def test_bad_suites_are_refused_with_the_key(tmp_path, edit, message):
@@ -214,3 +217,27 @@ def test_a_node_accuracy_just_short_of_its_target_says_by_how_much():
     results = {"tests": {"fog": {"node_accuracy": 0.98992, "lane": 0, "weather": "fog"}}, "baselines": {}}
     (line,) = shortfalls(suite, results)
     assert "98.99%" in line and "short by 0.01 points" in line, line
+
+
+def test_a_suite_can_test_another_rig_and_teach_the_segmenter_its_view(tmp_path):
+    """A robot's test on a car's map: simulated as a robot (on the sidewalk, no lane), scored
+    against the other lane's target; segmenter drives parse as drives."""
+    from sbev.evaluation.report import shortfalls
+    from sbev.evaluation.runner import sim_config
+
+    suite = json.loads((SUITES / "tiny.json").read_text())
+    suite["tests"].append({"name": "robot-rain", "vehicle": "R1", "rig": "robot", "lane": 1, "weather": "rain"})
+    suite["segmenter_drives"] = [{"vehicle": "R2", "rig": "robot", "start_m": 60}]
+    path = tmp_path / "suite.json"
+    path.write_text(json.dumps(suite))
+    s = load_suite(path)
+    robot = sim_config(s, s.tests[-1].drive())
+    assert robot.rig == "robot" and robot.lane is None and robot.weather == "rain"
+    car = sim_config(s, s.tests[2].drive())
+    assert car.rig == "car" and car.lane == 1
+    taught = sim_config(s, s.segmenter_drives[0])
+    assert taught.rig == "robot" and taught.start_m == 60 and taught.weather == "clone"
+    row = {"node_accuracy": 0.96, "lane": None, "weather": "rain"}
+    assert shortfalls(s, {"tests": {"robot-rain": {**row, "rig": "robot"}}, "baselines": {}}) == []  # 95 %
+    (line,) = shortfalls(s, {"tests": {"car-rain": {**row, "rig": "car"}}, "baselines": {}})
+    assert "target 99%" in line

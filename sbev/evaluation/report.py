@@ -64,7 +64,8 @@ def shortfalls(suite: Suite, results: dict) -> list[str]:
     map_lanes = {d.lane or 0 for d in suite.map}
     notes = []
     for name, r in results["tests"].items():
-        other_lane = suite.rig == "car" and (r.get("lane") or 0) not in map_lanes
+        rig = r.get("rig") or suite.rig  # another rig's view is the other lane's case at least
+        other_lane = rig != suite.rig or (rig == "car" and (r.get("lane") or 0) not in map_lanes)
         key = "node_accuracy_other_lane" if other_lane else "node_accuracy"
         acc = r.get("node_accuracy")
         if acc is not None and acc < TARGETS[key]:  # two decimals: one read 98.99 % as "99.0%, short by 0.0%"

@@ -44,12 +44,13 @@ def _log(progress: bool, text: str) -> None:
 
 def sim_config(suite: Suite, spec: DriveSpec) -> SimConfig:
     w = suite.world
+    rig = spec.rig or suite.rig
     return SimConfig(
         route=w.route,
         seed=w.seed,
         vehicle=spec.vehicle,
-        lane=spec.lane if suite.rig == "car" else None,
-        rig=suite.rig,
+        lane=spec.lane if rig == "car" else None,
+        rig=rig,
         weather=spec.weather,
         resolution=suite.resolution,
         start_m=spec.start_m if spec.start_m is not None else w.start_m,
@@ -96,6 +97,7 @@ class TestData:
     scored: np.ndarray  # frame ids the metrics use
     lane: int | None
     weather: str
+    rig: str
 
 
 @dataclass
@@ -241,21 +243,25 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
             path = simulated_drive(cache, sim_config(suite, spec), workers, progress)
             scored = None
         drive = open_drive(path)
+        rig = spec.rig or suite.rig
         tests.append(
             TestData(
                 t.name,
                 drive,
                 path,
                 np.arange(len(drive)) if scored is None else np.sort(scored),
-                spec.lane,
+                spec.lane if rig == "car" else None,  # a robot rides the sidewalk, as sim_config says
                 spec.weather,
+                rig,
             )
         )
+    seg_paths = [simulated_drive(cache, sim_config(suite, s), workers, progress) for s in suite.segmenter_drives]
     timings["drives_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
     _log(progress, "map: base")
-    base_path = build_map(cache, base_conf, map_paths, progress)
+    # the ablations share the base map's segmenter, so what it learnt from the segmenter drives
+    base_path = build_map(cache, base_conf, map_paths, progress, seg_paths)
     base = load_bundle(base_path)
     variants: dict[str, tuple[Path, tuple[str, ...]]] = {"base": (base_path, ())}
     seg = shared_segmenter(cache, base)
@@ -282,7 +288,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
         run, retrieval, (rasters, true_node) = evaluate_test(
             cache, base, loc, test, suite.track, (), suite.retrieval_rows, progress, workers
         )
-        results["tests"][test.name] = {**run.metrics, "lane": test.lane, "weather": test.weather}
+        results["tests"][test.name] = {**run.metrics, "lane": test.lane, "weather": test.weather, "rig": test.rig}
         runs[test.name] = run
         if retrieval:
             for row, metrics in retrieval.items():

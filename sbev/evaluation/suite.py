@@ -33,10 +33,15 @@ class WorldSpec(_Strict):
     kind: Literal["urban", "highway"] | None = None
 
 
+Rig = Literal["car", "robot"]
+
+
 class DriveSpec(_Strict):
-    """One simulated drive of the suite's world; start and length default to the world's."""
+    """One simulated drive of the suite's world; start and length default to the world's, the rig
+    to the suite's."""
 
     vehicle: str
+    rig: Rig | None = None
     lane: int | None = Field(None, ge=0)
     weather: str = "clone"
     lane_changes: bool = False
@@ -50,6 +55,7 @@ class TestSpec(_Strict):
     name: str = Field(min_length=1, max_length=64)
     split_of: int | None = Field(None, ge=0)
     vehicle: str | None = None
+    rig: Rig | None = Field(None, description="a new drive's rig, if not the suite's (a robot on a car's map)")
     lane: int | None = Field(None, ge=0)
     weather: str = "clone"
     lane_changes: bool = False
@@ -60,11 +66,14 @@ class TestSpec(_Strict):
     def _one_kind(self) -> TestSpec:
         if (self.split_of is None) == (self.vehicle is None):
             raise ValueError(f"test {self.name!r}: give either split_of (same-run) or vehicle (a new drive)")
+        if self.split_of is not None and self.rig is not None:
+            raise ValueError(f"test {self.name!r}: a same-run test is its map drive's rig; drop rig")
         return self
 
     def drive(self) -> DriveSpec:
         return DriveSpec(
             vehicle=self.vehicle or "",
+            rig=self.rig,
             lane=self.lane,
             weather=self.weather,
             lane_changes=self.lane_changes,
@@ -76,13 +85,17 @@ class TestSpec(_Strict):
 class Suite(_Strict):
     name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
     world: WorldSpec
-    rig: Literal["car", "robot"] = "car"
+    rig: Rig = "car"
     resolution: Literal["full", "half"] = "half"
     preset: str = "demo"
     map: list[DriveSpec] = Field(min_length=1)
     tests: list[TestSpec] = Field(min_length=1)
     ablations: list[Literal["base", "avg", "aug"]] = ["base"]
     # optional
+    segmenter_drives: list[DriveSpec] = Field(
+        [],
+        description="labelled drives of any rig that only train the map's segmenter (sbev map build --segmenter-drive)",
+    )
     seed: int = Field(0, description="map-building seed")
     build: dict = Field({}, description="overrides of the preset's map-building config, e.g. {'augment': {...}}")
     oracle: list[Literal["labels", "depth"]] = Field(
@@ -107,6 +120,12 @@ class Suite(_Strict):
         for t in self.tests:
             if t.split_of is not None and t.split_of >= len(self.map):
                 raise ValueError(f"test {t.name!r}: split_of {t.split_of} but the map has {len(self.map)} drive(s)")
+        for i, d in enumerate(self.map):
+            if d.rig not in (None, self.rig):
+                raise ValueError(
+                    f"map drive {i}: rig {d.rig} but the suite's is {self.rig}; a map is one rig's "
+                    "(segmenter_drives teach its segmenter other cameras)"
+                )
         if len(set(self.ablations)) != len(self.ablations):
             raise ValueError("ablations repeat")
         return self
