@@ -199,8 +199,8 @@ def _train_segmenter(
         return [pool[k] for k in np.linspace(0, len(pool) - 1, min(c.max_frames, len(pool))).astype(int)]
 
     picked = spread([(drives[frames.drive[i]], int(frames.index[i])) for i in np.nonzero(frames.train)[0]])
-    if extra:
-        picked += spread([(d, j) for d in extra for j in range(len(d))])
+    extra_picked = spread([(d, j) for d in extra for j in range(len(d))]) if extra else []
+    picked += extra_picked
     images, labels = [], []
     for d, j in _bar(picked, "segmenter data", progress, unit="frame"):
         images.append(cv2.resize(d.left_rgb(j), (w, h), interpolation=cv2.INTER_AREA))
@@ -240,11 +240,10 @@ def _train_segmenter(
         mapping={"empty": None, **{n: n for n in names[1:]}},
         intra_op_threads=conf.threads,
     )
-    extra_frames = min(c.max_frames, sum(len(d) for d in extra))
     return seg_conf, {
         "segmenter_onnx_max_abs_diff": diff,
         "segmenter_train_frames": int(len(images)),
-        "segmenter_extra_frames": int(extra_frames),
+        "segmenter_extra_frames": len(extra_picked),
     }
 
 

@@ -237,22 +237,21 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
         if t.split_of is not None:
             path = map_paths[t.split_of]
             scored = split.index[(split.drive == t.split_of) & ~split.train]
-            spec = suite.map[t.split_of]
+            sim = sim_config(suite, suite.map[t.split_of])
         else:
-            spec = t.drive()
-            path = simulated_drive(cache, sim_config(suite, spec), workers, progress)
+            sim = sim_config(suite, t.drive())
+            path = simulated_drive(cache, sim, workers, progress)
             scored = None
         drive = open_drive(path)
-        rig = spec.rig or suite.rig
         tests.append(
             TestData(
                 t.name,
                 drive,
                 path,
                 np.arange(len(drive)) if scored is None else np.sort(scored),
-                spec.lane if rig == "car" else None,  # a robot rides the sidewalk, as sim_config says
-                spec.weather,
-                rig,
+                sim.lane,  # None for a robot: it rides the sidewalk
+                sim.weather,
+                sim.rig,
             )
         )
     seg_paths = [simulated_drive(cache, sim_config(suite, s), workers, progress) for s in suite.segmenter_drives]
