@@ -115,21 +115,25 @@ def _load_drives(paths: list[Path]) -> list[Drive]:
     return drives
 
 
-def _check_labelled(drives: list[Drive]) -> None:
-    """Read one image of each to fail on unreadable data now, not hours into training."""
+def _check_labelled(drives: list[Drive], stereo: bool = True) -> None:
+    """Read one image of each to fail on unreadable data now, not hours into training; the right
+    camera's too where its frames will be matched (``stereo``: a mapping drive's)."""
     for d in drives:
-        d.left_rgb(0), d.right_rgb(len(d) - 1)
+        d.left_rgb(0)
+        if stereo:
+            d.right_rgb(len(d) - 1)
         if getattr(d, "gt_label_image", None) is None or d.gt_label_image(0) is None:
             raise BuildError(f"{d.root}: no class segmentation images to train the segmenter on")
 
 
 def _load_segmenter_drives(paths: list[Path], conf: MapBuildConfig) -> list[Drive]:
-    """Drives that only train the segmenter: any rig (the cameras a map will serve), no poses needed."""
+    """Drives that only train the segmenter: any rig (the cameras a map will serve), no poses or
+    right images needed."""
     if paths and ("labels" in conf.oracle or conf.segmenter_config is not None):
         how = "the labels oracle" if "labels" in conf.oracle else "a given segmenter"
         raise ConfigError(f"segmenter drives train the map's own segmenter, but this build uses {how}")
     drives = [open_drive(p) for p in paths]
-    _check_labelled(drives)
+    _check_labelled(drives, stereo=False)  # only left images and their labels are read
     return drives
 
 

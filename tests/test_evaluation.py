@@ -210,6 +210,31 @@ def test_cache_entries_are_whole(tiny_eval):
     assert all(p.with_suffix(".json").is_file() for p in (cache / "sbev").glob("*.npy"))
 
 
+def test_cached_sbevs_are_keyed_by_the_segmenters_config_too(tiny_eval):
+    """Two maps with the same segmenter file but another input size or normalisation label
+    frames differently: their S-BEVs never share a cache entry."""
+    import dataclasses
+
+    from sbev.bundle import load_bundle
+    from sbev.evaluation.cache import sbev_key
+
+    cache, _, _ = tiny_eval
+    bundle = load_bundle(next((cache / "bundles").glob("*.tar.gz")))
+    drives = sorted((cache / "drives").iterdir())
+    keys = {sbev_key(d, bundle, (), "ins") for d in drives}
+    assert keys <= {p.stem for p in (cache / "sbev").glob("*.npy")}  # the eval's own entries
+    m = bundle.manifest
+    other = dataclasses.replace(
+        bundle, manifest=m.model_copy(update={"segmenter_config": {**m.segmenter_config, "input_size_hw": [32, 64]}})
+    )
+    assert sbev_key(drives[0], other, (), "ins") != sbev_key(drives[0], bundle, (), "ins")
+    # with the labels oracle the segmenter makes nothing: its config is no part of the key
+    assert sbev_key(drives[0], other, ("labels",), "ins") == sbev_key(drives[0], bundle, ("labels",), "ins")
+    unsegmented = dataclasses.replace(bundle, manifest=m.model_copy(update={"segmenter_config": None}))
+    with pytest.raises(ConfigError, match="no segmenter"):
+        sbev_key(drives[0], unsegmented, (), "ins")
+
+
 def test_a_node_accuracy_just_short_of_its_target_says_by_how_much():
     from sbev.evaluation.report import shortfalls
 

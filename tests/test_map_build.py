@@ -14,7 +14,7 @@ from models.build import BuildError, main, split_frames
 from models.config import resolve
 from sbev.bundle import BundleError, load_bundle
 from sbev.datasets import open_drive
-from sbev.errors import BevError, ConfigError
+from sbev.errors import BevError, ConfigError, SbevError
 from sbev.geometry import angle_diff, se2_relative
 from sbev.localizer import Localizer, prior_window
 from sbev.pipeline import drive_sbevs
@@ -184,6 +184,9 @@ def test_a_segmenter_drive_of_another_rig_trains_the_segmenter_only(drive, bundl
     with pytest.raises(BuildError, match="segmentation"):
         main(resolve("tiny"), [drive], tmp_path / "x.tar.gz", segmenter_drive_paths=[nolabels])
     assert not (tmp_path / "x.tar.gz").exists()
+    shutil.rmtree(robot / "frames" / "rgb" / "Camera_1")  # its left images and labels alone are read
+    with pytest.raises(SbevError, match="Camera_1"):  # a mapping drive's right images are matched
+        main(resolve("tiny"), [robot], tmp_path / "x.tar.gz")
     out = tmp_path / "m.tar.gz"
     sbev("map", "build", drive, "--out", out, "--preset", "tiny", "--segmenter-drive", robot)  # its camera: allowed
     m = load_bundle(out).manifest

@@ -62,6 +62,23 @@ def simulated_drive(cache: Path, config: SimConfig, workers: int, progress: bool
     return simulate(config, out, workers=workers, progress=progress)
 
 
+def sbev_key(drive_path: Path, bundle: Bundle, oracle: tuple[str, ...], odometry: str) -> str:
+    """The cache key of a drive's S-BEVs through ``bundle``'s camera pipeline: everything that makes
+    them (the segmenter's file and its config, since input size and normalisation change its labels;
+    the raster's spec, the stereo settings, the oracle, the odometry) and nothing else."""
+    m = bundle.manifest
+    if "labels" in oracle:
+        segmenter: object = "labels"
+    elif m.segmenter is None or m.segmenter_config is None:
+        raise ConfigError(f"{bundle.source}: the map has no segmenter; run with the labels oracle")
+    else:
+        segmenter = [m.files.get(m.segmenter.file), m.segmenter_config]
+    return key_of(
+        "sbev", PIPELINE_REVISION, drive_key(drive_path), segmenter, m.bev_spec.model_dump(), m.stereo,
+        sorted(oracle), odometry,
+    )  # fmt: skip
+
+
 def bundle_sbevs(
     cache: Path,
     drive_path: Path,
@@ -75,14 +92,7 @@ def bundle_sbevs(
     segmenter) unless ``oracle`` names labels/depth. Returns the rasters and the measured
     camera-pipeline milliseconds per frame."""
     m = bundle.manifest
-    seg_sha = m.files.get(m.segmenter.file) if m.segmenter else None
-    if seg_sha is None and "labels" not in oracle:
-        raise ConfigError(f"{bundle.source}: the map has no segmenter; run with the labels oracle")
-    key = key_of(
-        "sbev", PIPELINE_REVISION, drive_key(drive_path), seg_sha if "labels" not in oracle else "labels",
-        m.bev_spec.model_dump(), m.stereo, sorted(oracle), odometry,
-    )  # fmt: skip
-    out = cache / "sbev" / f"{key}.npy"
+    out = cache / "sbev" / f"{sbev_key(drive_path, bundle, oracle, odometry)}.npy"
     meta = out.with_suffix(".json")
     if out.is_file() and meta.is_file():
         return np.load(out, allow_pickle=False), json.loads(meta.read_text())["ms_per_frame"]
