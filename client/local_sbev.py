@@ -11,7 +11,6 @@ from sbev.bev import OnlineSbev
 from sbev.bundle import load_bundle
 from sbev.camera import StereoRig
 from sbev.pipeline import FramePipeline
-from sbev.stereo import StereoConfig
 
 
 class LocalSbev:
@@ -24,7 +23,7 @@ class LocalSbev:
             raise ClientError("local", "no_segmenter", f"{bundle_path}: the map has no segmenter to run on the client")
         m = bundle.manifest
         self.spec = m.bev_spec
-        self.pipeline = FramePipeline(rig, self.spec, segmenter, StereoConfig.model_validate(m.stereo))
+        self.pipeline = FramePipeline(rig, self.spec, segmenter, m.stereo_config("query"))  # what the server would use
         self.online = OnlineSbev(self.spec)
 
     def frame(self, t_s: float, speed_mps: float, yaw_rate_radps: float, left, right) -> np.ndarray:

@@ -280,6 +280,11 @@ def stereo_config(conf: MapBuildConfig) -> StereoConfig:
     return StereoConfig(image_scale=conf.stereo_scale)
 
 
+def query_stereo_config(conf: MapBuildConfig) -> StereoConfig:
+    """The stereo settings the map's queries are to use (saved with it)."""
+    return stereo_config(conf).model_copy(update={"wls_min_confidence": conf.query_wls_min_confidence})
+
+
 def _sbevs(drives, conf: MapBuildConfig, segmenter, progress: bool) -> np.ndarray:
     depth = "gt" if "depth" in conf.oracle else "stereo"
     stereo = stereo_config(conf)
@@ -706,6 +711,7 @@ def main(
             "fine_pose": json.loads(conf.fine_pose.model_dump_json()),
             "fine_pose_covariance": {k: v.tolist() for k, v in covs.items() if k != "regressor"},
             "stereo": stereo_config(conf).model_dump(),
+            "query_stereo": query_stereo_config(conf).model_dump(),
             "training": {
                 **json.loads(conf.model_dump_json()),
                 "pose_scale_m": scale,

@@ -127,7 +127,7 @@ def bench_localize(
     bundle = load_bundle(map_path)
     drive = open_drive(drive_path)
     loc = Localizer(bundle, keyframe_coarse=keyframe_coarse)
-    rasters, camera_ms = bundle_sbevs(cache, drive_path, bundle, (), drive.deployed_odometry(), progress)
+    rasters, camera_ms = bundle_sbevs(cache, drive_path, bundle, (), drive.deployed_odometry(), progress, side="query")
     run = replay(loc, drive, TrackConfig(), rasters=rasters)
     measured = run.node >= 0
     out = {

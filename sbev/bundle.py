@@ -18,7 +18,7 @@ import tempfile
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -31,6 +31,9 @@ from sbev.stereo import StereoConfig
 FORMAT_VERSION = 1
 MAX_MEMBERS = 64
 MAX_MEMBER_BYTES = 2 << 30
+
+
+Side = Literal["map", "query"]  # whose frames an S-BEV is of: the map's own, or a vehicle's asking where it is
 
 
 class BundleError(SbevError):
@@ -91,14 +94,23 @@ class Manifest(BaseModel):
     fine_pose: FinePoseConfig = FinePoseConfig(method="regressor")
     fine_pose_covariance: dict[str, tuple[tuple[float, float, float], ...]] = {}  # method -> its covariance
     stereo: dict[str, Any]
+    # maps made before it existed say nothing: their queries use the map's own settings
+    query_stereo: dict[str, Any] | None = None
     training: dict[str, Any]
     metrics: dict[str, Any] = {}
     timings_s: dict[str, float] = {}
     files: dict[str, str]  # name -> sha256
 
-    def stereo_config(self) -> StereoConfig:
-        """The stereo settings the map's S-BEVs were made with, which its queries must use too."""
-        return StereoConfig.model_validate(self.stereo)
+    def stereo_config(self, side: Side) -> StereoConfig:
+        """The stereo settings the map's S-BEVs were made with (``side="map"``) or its queries' S-BEVs are
+        to be made with (``"query"``: the same matcher, possibly a stricter cut of doubtful pixels)."""
+        return StereoConfig.model_validate(self.stereo_settings(side))
+
+    def stereo_settings(self, side: Side) -> dict[str, Any]:
+        """:meth:`stereo_config` as saved (what cache keys hold)."""
+        if side not in ("map", "query"):
+            raise BundleError(f"stereo side must be map or query, not {side!r}")
+        return self.query_stereo if side == "query" and self.query_stereo is not None else self.stereo
 
     def covariance(self, fine_pose: str) -> tuple[tuple[float, float, float], ...] | None:
         """The measurement covariance (vehicle frame) of a fine pose, None where the map has none."""

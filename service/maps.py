@@ -76,7 +76,7 @@ def open_runtime(
         localizer.localize(np.ones((n, n), np.uint8))  # filled: a blank S-BEV is refused before inference
         if segmenter is not None:
             segmenter.segment(np.zeros((48, 64, 3), np.uint8))
-        stereo = bundle.manifest.stereo_config()
+        stereo = bundle.manifest.stereo_config("query")  # the frames it is sent are queries
     except (SbevError, ValueError) as exc:
         raise BundleError(f"{bundle.source}: probe inference failed ({exc})") from None
     return MapRuntime(version, bundle, localizer, segmenter, stereo, bundle.node_average(), fine_pose, keyframe_coarse)

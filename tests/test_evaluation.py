@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sbev.bundle import BundleError
 from sbev.errors import ConfigError
 from sbev.evaluation.cache import drive_key, sim_key
 from sbev.evaluation.suite import load_suite
@@ -41,7 +42,7 @@ def test_a_map_is_keyed_by_its_segmenter_drives_too(tmp_path, monkeypatch):
     key of a bundle built without any is what it was."""
     pytest.importorskip("torch")
     import models.build as build_mod
-    from models.build import BUILD_REVISION, stereo_config
+    from models.build import BUILD_REVISION, query_stereo_config, stereo_config
     from models.config import resolve
     from sbev.evaluation.cache import build_map, key_of
 
@@ -57,8 +58,8 @@ def test_a_map_is_keyed_by_its_segmenter_drives_too(tmp_path, monkeypatch):
     plain = build_map(tmp_path / "cache", conf, drives[:1], False)
     taught = build_map(tmp_path / "cache", conf, drives[:1], False, drives[1:])
     assert plain != taught and built == [(plain, []), (taught, drives[1:])]
-    old = key_of("bundle", BUILD_REVISION, json.loads(conf.model_dump_json()), stereo_config(conf).model_dump(),
-                 [drive_key(drives[0])])  # fmt: skip
+    stereo = [stereo_config(conf).model_dump(), query_stereo_config(conf).model_dump()]
+    old = key_of("bundle", BUILD_REVISION, json.loads(conf.model_dump_json()), stereo, [drive_key(drives[0])])
     assert plain.name == f"{old}.tar.gz"
     assert build_map(tmp_path / "cache", conf, drives[:1], False, drives[1:]) == taught and len(built) == 2  # cached
 
@@ -221,18 +222,45 @@ def test_cached_sbevs_are_keyed_by_the_segmenters_config_too(tiny_eval):
     cache, _, _ = tiny_eval
     bundle = load_bundle(next((cache / "bundles").glob("*.tar.gz")))
     drives = sorted((cache / "drives").iterdir())
-    keys = {sbev_key(d, bundle, (), "ins") for d in drives}
+    keys = {sbev_key(d, bundle, (), "ins", "query") for d in drives}
     assert keys <= {p.stem for p in (cache / "sbev").glob("*.npy")}  # the eval's own entries
     m = bundle.manifest
     other = dataclasses.replace(
         bundle, manifest=m.model_copy(update={"segmenter_config": {**m.segmenter_config, "input_size_hw": [32, 64]}})
     )
-    assert sbev_key(drives[0], other, (), "ins") != sbev_key(drives[0], bundle, (), "ins")
+    assert sbev_key(drives[0], other, (), "ins", "query") != sbev_key(drives[0], bundle, (), "ins", "query")
     # with the labels oracle the segmenter makes nothing: its config is no part of the key
-    assert sbev_key(drives[0], other, ("labels",), "ins") == sbev_key(drives[0], bundle, ("labels",), "ins")
+    labels = ("labels",)
+    assert sbev_key(drives[0], other, labels, "ins", "query") == sbev_key(drives[0], bundle, labels, "ins", "query")
     unsegmented = dataclasses.replace(bundle, manifest=m.model_copy(update={"segmenter_config": None}))
     with pytest.raises(ConfigError, match="no segmenter"):
-        sbev_key(drives[0], unsegmented, (), "ins")
+        sbev_key(drives[0], unsegmented, (), "ins", "query")
+
+
+def test_queries_and_the_maps_own_frames_are_cached_apart(tiny_eval):
+    """The map's frames and the queries' go through different stereo settings (the queries' cut): the
+    eval computed and cached both sides of the mapping drive, under different keys; a map that gives its
+    queries no settings of their own (built before they existed) shares one entry."""
+    import dataclasses
+
+    from sbev.bundle import load_bundle
+    from sbev.evaluation.cache import sbev_key
+
+    cache, out, _ = tiny_eval
+    bundle = load_bundle(next((cache / "bundles").glob("*.tar.gz")))
+    m = bundle.manifest
+    assert m.stereo_config("map").wls_min_confidence == 0.0
+    assert m.stereo_config("query").wls_min_confidence == m.training["query_wls_min_confidence"] > 0
+    mapping = Path(json.loads((out / "results.json").read_text())["config"]["drives"]["map"][0])
+    cached = {p.stem for p in (cache / "sbev").glob("*.npy")}
+    as_map, as_query = (sbev_key(mapping, bundle, (), "auto", side) for side in ("map", "query"))
+    assert as_map in cached and as_map != as_query
+    assert sbev_key(mapping, bundle, (), "ins", "query") in cached  # the same-run test's frames
+    older = dataclasses.replace(bundle, manifest=m.model_copy(update={"query_stereo": None}))
+    assert older.manifest.stereo_config("query") == m.stereo_config("map")
+    assert sbev_key(mapping, older, (), "auto", "query") == as_map
+    with pytest.raises(BundleError, match="map or query"):
+        m.stereo_config("both")
 
 
 def test_a_node_accuracy_just_short_of_its_target_says_by_how_much():

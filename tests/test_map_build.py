@@ -363,6 +363,8 @@ def test_inspect_and_segeval_commands(bundle_path, drive, tmp_path):
     assert re.search(r"fine pose: register, \d+ keyframes", r.stdout) and "held-out node_accuracy" in r.stdout
     # what the build measured of the road's dashes, and the windows it left
     assert re.search(r"up to [\d.]+ m from a prior and [\d.]+ m by the dashes \(the build (measured|found)", r.stdout)
+    # the map's frames keep every stereo pixel; queries cut the doubtful ones (the build's default)
+    assert "WLS confidence cut 0 on the map's frames, 0.5 on queries" in r.stdout
     fog = simulate(
         SimConfig(route="kitti00", seed=7, vehicle="V1", weather="fog", frames=20), tmp_path / "fog", progress=False
     )

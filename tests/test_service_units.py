@@ -128,3 +128,17 @@ def test_the_localizer_settings_pick_each_maps_localizer(tiny_bundle, tmp_path):
     store = MapStore(tmp_path / "store-nearest", None, "nearest")
     store.activate(store.add_file(tiny_bundle, "test")["version"])
     assert store.active.localizer.refiner.coarse == "nearest"
+
+
+def test_the_server_and_a_client_match_stereo_frames_with_the_maps_query_settings(tiny_bundle, tiny_drive, tmp_path):
+    """A frame sent to the server is a query: its stereo is the map's query settings (the confidence
+    cut), not those its own frames were made with; a client computing S-BEVs uses the same."""
+    from client.local_sbev import LocalSbev
+    from sbev.datasets import open_drive
+    from service.maps import MapStore
+
+    store = MapStore(tmp_path / "store")
+    store.activate(store.add_file(tiny_bundle, "test")["version"])
+    m = store.active.bundle.manifest
+    assert store.active.stereo == m.stereo_config("query") != m.stereo_config("map")
+    assert LocalSbev(tiny_bundle, open_drive(tiny_drive).rig).pipeline.matcher.config == store.active.stereo

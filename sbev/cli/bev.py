@@ -50,7 +50,7 @@ def run_bev(
 
         bundle = load_bundle(bundle_path)
         m = bundle.manifest
-        spec, stereo = m.bev_spec, m.stereo_config()
+        spec, stereo = m.bev_spec, m.stereo_config("query")
         segmenter = bundle.segmenter()
         seg_info = {"kind": "bundle", "bundle": str(bundle_path), "map_id": m.map_id}
         if segmenter is None:  # a map built on label images

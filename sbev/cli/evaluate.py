@@ -54,7 +54,7 @@ def run_localize(
         segmenter = getattr(drive, "label_segmenter", lambda: None)()
         if segmenter is None:
             raise ConfigError(f"{bundle_path}: the map has no segmenter and the drive has no label images")
-    stereo = m.stereo_config()
+    stereo = m.stereo_config("query")
     rasters, _ = drive_sbev_array(drive, m.bev_spec, segmenter, "stereo", stereo, drive.deployed_odometry())
     run = replay(loc, drive, TrackConfig(vote_k=vote_k, gated=gated and use_filter, use_gnss=gnss), rasters=rasters)
     poses = run.pose_fused if use_filter else run.pose_raw

@@ -75,6 +75,13 @@ def run_inspect(path: Path, png: Path | None) -> None:
            if taught else "")
         + f"; preset {m.training.get('preset')}, ablation {m.training.get('ablation')}"
     )  # fmt: skip
+    mapped, query = m.stereo_config("map"), m.stereo_config("query")
+    print(
+        f"  stereo: SGBM {mapped.mode} at scale {mapped.image_scale:g}, "
+        f"WLS confidence cut {mapped.wls_min_confidence:g} on the map's frames, {query.wls_min_confidence:g} on queries"
+        + ("" if query.model_copy(update={"wls_min_confidence": mapped.wls_min_confidence}) == mapped
+           else " (other query settings too)")
+    )  # fmt: skip
     method = m.fine_pose.method
     keyframes = bundle.keyframes()
     kf = m.fine_pose.keyframes

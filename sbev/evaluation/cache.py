@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sbev.bundle import Bundle
+from sbev.bundle import Bundle, Side
 from sbev.datasets import open_drive
 from sbev.errors import ConfigError
 from sbev.io import atomic_write_json
@@ -62,10 +62,10 @@ def simulated_drive(cache: Path, config: SimConfig, workers: int, progress: bool
     return simulate(config, out, workers=workers, progress=progress)
 
 
-def sbev_key(drive_path: Path, bundle: Bundle, oracle: tuple[str, ...], odometry: str) -> str:
+def sbev_key(drive_path: Path, bundle: Bundle, oracle: tuple[str, ...], odometry: str, side: Side) -> str:
     """The cache key of a drive's S-BEVs through ``bundle``'s camera pipeline: everything that makes
     them (the segmenter's file and its config, since input size and normalisation change its labels;
-    the raster's spec, the stereo settings, the oracle, the odometry) and nothing else."""
+    the raster's spec, the stereo settings of that ``side``, the oracle, the odometry) and nothing else."""
     m = bundle.manifest
     if "labels" in oracle:
         segmenter: object = "labels"
@@ -74,8 +74,8 @@ def sbev_key(drive_path: Path, bundle: Bundle, oracle: tuple[str, ...], odometry
     else:
         segmenter = [m.files.get(m.segmenter.file), m.segmenter_config]
     return key_of(
-        "sbev", PIPELINE_REVISION, drive_key(drive_path), segmenter, m.bev_spec.model_dump(), m.stereo,
-        sorted(oracle), odometry,
+        "sbev", PIPELINE_REVISION, drive_key(drive_path), segmenter, m.bev_spec.model_dump(),
+        m.stereo_settings(side), sorted(oracle), odometry,
     )  # fmt: skip
 
 
@@ -87,19 +87,21 @@ def bundle_sbevs(
     odometry: str = "ins",
     progress: bool = True,
     threads: int = 1,
+    *,
+    side: Side,
 ) -> tuple[np.ndarray, float]:
-    """Every frame's S-BEV in ``bundle``'s spec, through its camera pipeline (SGBM+WLS and its
-    segmenter) unless ``oracle`` names labels/depth. Returns the rasters and the measured
-    camera-pipeline milliseconds per frame."""
+    """Every frame's S-BEV in ``bundle``'s spec, through its camera pipeline (SGBM+WLS with the
+    ``side``'s settings, and its segmenter) unless ``oracle`` names labels/depth. Returns the rasters
+    and the measured camera-pipeline milliseconds per frame."""
     m = bundle.manifest
-    out = cache / "sbev" / f"{sbev_key(drive_path, bundle, oracle, odometry)}.npy"
+    out = cache / "sbev" / f"{sbev_key(drive_path, bundle, oracle, odometry, side)}.npy"
     meta = out.with_suffix(".json")
     if out.is_file() and meta.is_file():
         return np.load(out, allow_pickle=False), json.loads(meta.read_text())["ms_per_frame"]
     drive = open_drive(drive_path)
     segmenter = drive.label_segmenter() if "labels" in oracle else bundle.segmenter(threads)
     depth = "gt" if "depth" in oracle else "stereo"
-    stereo = m.stereo_config()
+    stereo = m.stereo_config(side)
     rasters, ms = drive_sbev_array(drive, m.bev_spec, segmenter, depth, stereo, odometry, progress)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(f".tmp{os.getpid()}.npy")
@@ -111,11 +113,12 @@ def bundle_sbevs(
 
 def build_map(cache: Path, conf, drives: list[Path], progress: bool, segmenter_drives: list[Path] = ()) -> Path:
     """The bundle for ``conf`` on ``drives`` (and ``segmenter_drives``), built only when not cached."""
-    from models.build import BUILD_REVISION, stereo_config
+    from models.build import BUILD_REVISION, query_stereo_config, stereo_config
     from models.build import main as build
 
     # the stereo settings too: their defaults are code, not config, and make every S-BEV of the map
-    stereo = stereo_config(conf).model_dump()
+    # (and the queries' settings it saves)
+    stereo = [stereo_config(conf).model_dump(), query_stereo_config(conf).model_dump()]
     parts = ["bundle", BUILD_REVISION, json.loads(conf.model_dump_json()), stereo, [drive_key(p) for p in drives]]
     if segmenter_drives:  # a key part only when given, so bundles cached without any keep their keys
         parts.append({"segmenter_drives": [drive_key(p) for p in segmenter_drives]})

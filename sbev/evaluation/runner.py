@@ -148,7 +148,7 @@ def evaluate_test(
     if drive.poses_map is None:
         raise ConfigError(f"test {test.name}: {test.path} has no ground-truth poses to score against")
     truth = drive.poses_map
-    rasters, pipeline_ms = bundle_sbevs(cache, test.path, bundle, oracle, "ins", progress)
+    rasters, pipeline_ms = bundle_sbevs(cache, test.path, bundle, oracle, "ins", progress, side="query")
     topo = TopoMap(bundle.nodes_map, TopoConfig(**m.topo))
     true_node = topo.assign(truth).node
     scored = test.scored
@@ -181,7 +181,7 @@ def evaluate_test(
 
 def _map_frames(cache: Path, bundle: Bundle, map_paths: list[Path], split, progress: bool) -> bl.MapFrames:
     drives = [open_drive(p) for p in map_paths]
-    sbev = np.concatenate([bundle_sbevs(cache, p, bundle, (), "auto", progress)[0] for p in map_paths])
+    sbev = np.concatenate([bundle_sbevs(cache, p, bundle, (), "auto", progress, side="map")[0] for p in map_paths])
     keep = split.train
     return bl.MapFrames(
         drives, split.drive[keep], split.index[keep], split.poses_map[keep], split.node[keep], sbev[keep]

@@ -41,7 +41,7 @@ def load_test(bundle_path: Path, drive_path: Path, cache: Path) -> tuple[Bundle,
     """The map, the drive, its S-BEVs (the eval's cache) and each frame's true node."""
     bundle = load_bundle(bundle_path)
     drive = open_drive(drive_path)
-    rasters, _ = bundle_sbevs(cache, drive_path, bundle, (), "ins", False)
+    rasters, _ = bundle_sbevs(cache, drive_path, bundle, (), "ins", False, side="query")
     true_node = TopoMap(bundle.nodes_map, TopoConfig(**bundle.manifest.topo)).assign(drive.poses_map).node
     return bundle, drive, rasters, true_node
 

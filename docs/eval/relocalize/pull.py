@@ -52,8 +52,8 @@ def main() -> None:
     truth = drive.poses_map[sampled]
     for name in args.oracle:
         oracle = ORACLES[name]
-        mapping_sbevs, _ = bundle_sbevs(args.cache, args.map_drive, bundle, oracle, "ins", False)
-        sbevs, _ = bundle_sbevs(args.cache, args.drive, bundle, oracle, "ins", False)
+        mapping_sbevs, _ = bundle_sbevs(args.cache, args.map_drive, bundle, oracle, "ins", False, side="map")
+        sbevs, _ = bundle_sbevs(args.cache, args.drive, bundle, oracle, "ins", False, side="query")
         refiner = KeyframeRefiner(
             mapping_sbevs[frame_of_keyframe], keyframes_map, m.bev_spec, m.class_names, m.fine_pose.keyframes
         )
