@@ -122,8 +122,9 @@ class MapBuildConfig(BaseModel):
     )
     stereo_scale: float = Field(1.0, gt=0.0, le=1.0)
     # Queries only: the map's S-BEVs keep every pixel (the 0.5 cut on map and queries both localized no
-    # better), but cutting a query's pixels its left-right check rates low removed most of the stereo's
-    # forward bias (replays on the demo's robot: 92.3 -> 95.7 %, urban night 98.5 -> 98.9 %, KITTI 00 held)
+    # better). With queries cut at 0.5 the demo's robot read 92.3 -> 95.7 % and the highway's rain
+    # 98.9 -> 99.6 %, KITTI 00 held 99.0 % or more; the regressor fine pose, trained on uncut S-BEVs,
+    # falls with it (README "Query-side stereo"): 0 for a map served with the regressor
     query_wls_min_confidence: float = Field(
         0.5,
         ge=0.0,
