@@ -1,10 +1,12 @@
-"""The per-session localization filter (paper III-F): state [x_m, y_m, theta_rad] in the map frame.
+"""The per-session localization filter (paper III-F): state [x_m, y_m, theta_rad] in the map frame,
+and (``FilterConfig.speed_scale_sigma`` > 0, the default) the odometry's speed scale factor.
 
 Prediction from INS velocities with a unicycle model, process noise growing with dt; updates from
 S-BEV measurements (covariance from the bundle, given in the vehicle frame) and GNSS fixes (their own
 sigma), through filterpy's EKF update (Joseph-form covariance) with a wrapped heading innovation.
 Every update is gated by its Mahalanobis distance against H P H' + R; rejections are counted.
-The whole state serialises to bytes and back exactly, without pickle.
+The whole state serialises to bytes and back exactly, without pickle. ``x`` and ``P`` are the pose
+and its covariance whatever the state holds.
 """
 
 from __future__ import annotations
@@ -65,6 +67,17 @@ class FilterConfig:
     reanchor_after: int = 20
     reanchor_sigma_m: float = 1.0
     reanchor_sigma_deg: float = 5.0
+    # The odometry's speed errs by a scale factor (wheel wear, tyre pressure, a calibration: the
+    # simulator's INS by 1 + N(0, 0.5 %)), and the filter, taking it as truth, ran ahead or behind
+    # by a steady lag wherever its measurements count for less than the odometry (sigmas of 0.5-1 m
+    # along the road): highway same-run, one frame in five measured and the speed 1.5 % high, fused
+    # 0.30 m ahead of measurements 0.16 m behind. A fourth state, the factor the INS speed is
+    # multiplied by, starts at 1 with this sigma and walks by speed_scale_walk per sqrt(second)
+    # (0 sigma: no such state, the pose alone). It is kept across restarts: it belongs to the
+    # vehicle, not to where the filter thinks the vehicle is.
+    speed_scale_sigma: float = 0.02
+    speed_scale_walk: float = 1e-4
+    speed_scale_bounds: tuple[float, float] = (0.8, 1.2)  # never outside: a factor this far off is a bug
 
 
 def _finite(name: str, *values) -> None:
@@ -98,7 +111,16 @@ class LocalizationFilter:
 
     def __init__(self, config: FilterConfig | None = None):
         self.config = config or FilterConfig()
-        self._ekf = ExtendedKalmanFilter(dim_x=3, dim_z=3)
+        c = self.config
+        lo, hi = c.speed_scale_bounds
+        if c.speed_scale_sigma < 0 or c.speed_scale_walk < 0 or not 0 < lo <= 1 <= hi:
+            raise FilterError("speed_scale_sigma and speed_scale_walk must not be negative, the bounds hold 1")
+        self._k = 3 if c.speed_scale_sigma > 0 else None  # the speed scale's index in the state
+        self.dim = 3 if self._k is None else 4
+        self._ekf = ExtendedKalmanFilter(dim_x=self.dim, dim_z=3)
+        if self._k is not None:
+            self._ekf.x[self._k, 0] = 1.0
+            self._ekf.P[self._k, self._k] = c.speed_scale_sigma**2
         self.initialised = False
         self.t_s: float | None = None
         self.updates = 0
@@ -119,11 +141,20 @@ class LocalizationFilter:
 
     @property
     def x(self) -> np.ndarray:
-        return self._ekf.x.ravel().copy()
+        """The pose [x_m, y_m, theta_rad]."""
+        return self._ekf.x[:3, 0].copy()
 
     @property
     def P(self) -> np.ndarray:
-        return self._ekf.P.copy()
+        """The pose's covariance (3, 3)."""
+        return self._ekf.P[:3, :3].copy()
+
+    @property
+    def speed_scale(self) -> tuple[float, float]:
+        """The odometry speed's estimated scale factor and its sigma ((1, 0) without that state)."""
+        if self._k is None:
+            return 1.0, 0.0
+        return float(self._ekf.x[self._k, 0]), float(np.sqrt(max(self._ekf.P[self._k, self._k], 0.0)))
 
     def check_time(self, t_s: float) -> None:
         """Refuse a timestamp that is not finite or goes back, without changing anything."""
@@ -138,9 +169,14 @@ class LocalizationFilter:
         return dt
 
     def _init(self, x: np.ndarray, sigma_xy: float, sigma_theta: float) -> None:
-        self._ekf.x = np.asarray(x, dtype=np.float64).reshape(3, 1)
+        """A new pose; the speed scale factor and its variance kept, uncorrelated with the pose."""
+        keep = self._ekf.P.copy()
+        self._ekf.x[:3, 0] = np.asarray(x, dtype=np.float64)
         self._ekf.x[2, 0] = wrap_angle(self._ekf.x[2, 0])
-        self._ekf.P = np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
+        self._ekf.P = np.zeros((self.dim, self.dim))
+        self._ekf.P[:3, :3] = np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
+        if self._k is not None:
+            self._ekf.P[self._k, self._k] = keep[self._k, self._k]
         self.initialised = True
         self.anchored, self.held, self.held_t_s = False, None, None
         self.gnss_innovation_m, self.gnss_fixes = np.zeros(2), 0
@@ -167,18 +203,22 @@ class LocalizationFilter:
         if not self.initialised or dt == 0.0:
             return
         c = self.config
+        scale = self.speed_scale[0]
         if self.held is not None:
-            self.held = _unicycle(self.held, speed_mps, yaw_rate_radps, dt)[0]
-        moved, mid = _unicycle(self._ekf.x.ravel(), speed_mps, yaw_rate_radps, dt)
-        self._ekf.x = moved.reshape(3, 1)
-        F = np.array(
-            [[1.0, 0.0, -speed_mps * dt * np.sin(mid)], [0.0, 1.0, speed_mps * dt * np.cos(mid)], [0.0, 0.0, 1.0]]
-        )
+            self.held = _unicycle(self.held, scale * speed_mps, yaw_rate_radps, dt)[0]
+        moved, mid = _unicycle(self._ekf.x[:3, 0], scale * speed_mps, yaw_rate_radps, dt)
+        self._ekf.x[:3, 0] = moved
+        F = np.eye(self.dim)
+        F[0, 2], F[1, 2] = -scale * speed_mps * dt * np.sin(mid), scale * speed_mps * dt * np.cos(mid)
+        if self._k is not None:  # the distance driven is the factor times the odometry's
+            F[0, self._k], F[1, self._k] = speed_mps * dt * np.cos(mid), speed_mps * dt * np.sin(mid)
         R = np.array([[np.cos(mid), -np.sin(mid)], [np.sin(mid), np.cos(mid)]])
         q_xy = R @ np.diag([c.speed_sigma_mps**2, c.lateral_sigma_mps**2]) @ R.T * dt
-        Q = np.zeros((3, 3))
+        Q = np.zeros((self.dim, self.dim))
         Q[:2, :2] = q_xy
         Q[2, 2] = c.yaw_rate_sigma_radps**2 * dt
+        if self._k is not None:
+            Q[self._k, self._k] = c.speed_scale_walk**2 * dt
         self._ekf.P = F @ self._ekf.P @ F.T + Q
 
     def _gated_update(self, z: np.ndarray, H: np.ndarray, R: np.ndarray) -> bool:
@@ -191,6 +231,8 @@ class LocalizationFilter:
             return False
         self._ekf.update(z.reshape(-1, 1), lambda _x: H, lambda x: H @ x, R=R, residual=_residual)
         self._ekf.x[2, 0] = wrap_angle(self._ekf.x[2, 0])
+        if self._k is not None:
+            self._ekf.x[self._k, 0] = float(np.clip(self._ekf.x[self._k, 0], *self.config.speed_scale_bounds))
         self.updates += 1
         return True
 
@@ -209,7 +251,7 @@ class LocalizationFilter:
             self.held, self.held_t_s = pose_map.copy(), float(t_s)  # not fused, not rejected: it waits
             self.unfused_in_row += 1
             return False
-        accepted = self._gated_update(pose_map, np.eye(3), R)
+        accepted = self._gated_update(pose_map, np.eye(3, self.dim), R)
         self.rejected_in_row = 0 if accepted else self.rejected_in_row + 1
         self.unfused_in_row = 0 if accepted else self.unfused_in_row + 1
         if accepted:
@@ -224,7 +266,8 @@ class LocalizationFilter:
         """Raise the heading and position sigmas to the re-anchoring floor (correlations kept)
         and wait for two S-BEV measurements that agree before fusing one."""
         c = self.config
-        floor = np.array([c.reanchor_sigma_m, c.reanchor_sigma_m, np.deg2rad(c.reanchor_sigma_deg)])
+        floor = np.zeros(self.dim)
+        floor[:3] = [c.reanchor_sigma_m, c.reanchor_sigma_m, np.deg2rad(c.reanchor_sigma_deg)]
         P = self._ekf.P
         self._ekf.P = covariance_with_sigmas(P, np.maximum(np.sqrt(np.maximum(np.diag(P), 0.0)), floor))
         self.anchored, self.held, self.held_t_s = False, None, None
@@ -251,7 +294,7 @@ class LocalizationFilter:
         innovation = xy_m - self._ekf.x[:2, 0]
         self.gnss_fixes += 1
         self.gnss_innovation_m += (innovation - self.gnss_innovation_m) / min(self.gnss_fixes, c.gnss_drift_fixes)
-        H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        H = np.eye(2, self.dim)
         accepted = self._gated_update(xy_m, H, np.eye(2) * (sigma_m * c.gnss_sigma_scale) ** 2)
         self.gnss_rejected_in_row = 0 if accepted else self.gnss_rejected_in_row + 1
         drifted = (
@@ -305,10 +348,21 @@ class LocalizationFilter:
         except ValueError:
             raise FilterError("corrupt filter state header") from None
         arrays = np.frombuffer(data[start + n :], dtype="<f8")
-        if arrays.size != 12:
+        dim = {12: 3, 20: 4}.get(arrays.size)
+        if dim is None:
             raise FilterError("corrupt filter state arrays")
-        cfg = FilterConfig(**head["config"], gate_chi2={int(k): v for k, v in head["gate_chi2"].items()})
+        conf = dict(head["config"])
+        if "speed_scale_bounds" in conf:
+            conf["speed_scale_bounds"] = tuple(conf["speed_scale_bounds"])
+        elif dim == 3:  # saved before the speed scale state: it runs on as it was saved
+            conf["speed_scale_sigma"] = 0.0
+        try:
+            cfg = FilterConfig(**conf, gate_chi2={int(k): v for k, v in head["gate_chi2"].items()})
+        except TypeError as e:
+            raise FilterError(f"filter state of another version: {e}") from None
         f = cls(cfg)
+        if f.dim != dim:
+            raise FilterError(f"corrupt filter state: {dim} states for a config of {f.dim}")
         f.initialised, f.t_s, f.updates, f.rejected = (
             head["initialised"],
             head["t_s"],
@@ -328,6 +382,6 @@ class LocalizationFilter:
         f.held_t_s = head.get("held_t_s")
         v = head.get("velocities")
         f.velocities = None if v is None else (float(v[0]), float(v[1]))
-        f._ekf.x = arrays[:3].reshape(3, 1).copy()
-        f._ekf.P = arrays[3:].reshape(3, 3).copy()
+        f._ekf.x = arrays[:dim].reshape(dim, 1).copy()
+        f._ekf.P = arrays[dim:].reshape(dim, dim).copy()
         return f

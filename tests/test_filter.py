@@ -87,6 +87,7 @@ def test_serialisation_round_trips_exactly():
     )
     assert [getattr(g, c) for c in counters] == [getattr(f, c) for c in counters]
     assert g.gnss_fixes == 3 and np.array_equal(g.gnss_innovation_m, f.gnss_innovation_m)
+    assert g.dim == f.dim == 4 and g.speed_scale == f.speed_scale and f.speed_scale[1] < 0.02
     f.predict(2.0, 10.0, 0.0)
     g.predict(2.0, 10.0, 0.0)
     assert np.array_equal(g.x, f.x)
@@ -364,6 +365,63 @@ def test_a_frames_velocities_carry_it_to_the_next_frame_as_dead_reckoning_does()
         np.testing.assert_allclose(f.x, dead_reckoned[k], atol=1e-12, err_msg=f"frame {k}")
     g = LocalizationFilter.from_bytes(f.to_bytes())  # the service keeps the velocities with the state
     assert g.velocities == f.velocities == (0.0, 0.0)
+
+
+def test_a_state_saved_before_the_speed_scale_loads_and_runs_on_the_pose_alone():
+    import json
+    import struct
+
+    f = LocalizationFilter(FilterConfig(speed_scale_sigma=0.0))
+    f.initialise(np.array([1.0, 2.0, 0.3]), 0.5, 0.1)
+    data = f.to_bytes()
+    (n,) = struct.unpack("<I", data[8:12])
+    head = json.loads(data[12 : 12 + n])
+    for k in ("speed_scale_sigma", "speed_scale_walk", "speed_scale_bounds"):
+        del head["config"][k]  # as an older release wrote it
+    old = json.dumps(head).encode()
+    g = LocalizationFilter.from_bytes(data[:8] + struct.pack("<I", len(old)) + old + data[12 + n :])
+    assert g.dim == 3 and g.speed_scale == (1.0, 0.0) and np.array_equal(g.x, f.x)
+    g.predict(1.0, 10.0, 0.0)
+    g.predict(2.0, 10.0, 0.0)
+    assert g.x[0] == pytest.approx(1.0 + 10.0 * np.cos(0.3))
+    with pytest.raises(FilterError, match="corrupt filter state arrays"):
+        LocalizationFilter.from_bytes(data[:-8])
+    with pytest.raises(FilterError, match="must not be negative"):
+        LocalizationFilter(FilterConfig(speed_scale_sigma=-0.1))
+
+
+def lagging_drive(config: FilterConfig, odometry_scale: float, every: int = 5) -> tuple[LocalizationFilter, np.ndarray]:
+    """A straight 25 m/s drive whose odometry reads ``odometry_scale`` times the speed, an S-BEV
+    measurement on every ``every``-th frame (longitudinal sigma 1 m, unbiased noise) and no GNSS;
+    the filter and its longitudinal errors (m, signed) at the measured frames of the last half."""
+    rng = np.random.default_rng(3)
+    truth, t = drive(600, v=25.0, w=0.0)
+    cov = np.diag([1.0, 0.1**2, np.deg2rad(0.5) ** 2])
+    f = LocalizationFilter(config)
+    f.initialise(truth[0], 0.5, 0.01)
+    errors = []
+    for k in range(1, len(t)):
+        f.predict(t[k], 25.0 * odometry_scale, 0.0)
+        if k % every == 0:
+            f.update_pose(t[k], truth[k] + [rng.normal(0, 1.0), rng.normal(0, 0.1), 0.0], cov)
+            if k >= len(t) // 2:
+                errors.append(f.x[0] - truth[k, 0])
+    return f, np.array(errors)
+
+
+def test_the_odometrys_speed_scale_is_learnt_and_its_lag_removed():
+    f, with_scale = lagging_drive(FilterConfig(), 1.015)
+    assert f.speed_scale[0] == pytest.approx(1 / 1.015, abs=0.003) and f.speed_scale[1] < 0.005
+    _, pose_alone = lagging_drive(FilterConfig(speed_scale_sigma=0.0), 1.015)
+    assert np.mean(pose_alone) > 0.2  # the pose alone runs ahead by a steady lag ...
+    assert abs(np.mean(with_scale)) < 0.1 and np.mean(np.abs(with_scale)) < 0.6 * np.mean(np.abs(pose_alone))
+    g, _ = lagging_drive(FilterConfig(), 1.0)  # ... and a right odometry is left as it is
+    assert g.speed_scale[0] == pytest.approx(1.0, abs=0.003)
+    g.initialise(np.zeros(3), 5.0, 0.5)  # a restart keeps the factor: it is the vehicle's
+    assert g.speed_scale[0] == pytest.approx(1.0, abs=0.003) and g.speed_scale[1] < 0.005
+    f.initialise(np.zeros(3), 5.0, 0.5)
+    assert f.speed_scale[0] == pytest.approx(1 / 1.015, abs=0.003)
+    assert np.allclose(f._ekf.P[:3, 3], 0.0)  # ... uncorrelated with the new pose
 
 
 def held_off_by_agreeing_measurements(

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +21,7 @@ from sbev.evaluation.cache import build_map, bundle_sbevs, default_cache_dir, si
 from sbev.evaluation.metrics import end_to_end, fine_errors, gnss_errors, node_accuracy
 from sbev.evaluation.replay import Replay, replay
 from sbev.evaluation.suite import DriveSpec, Suite
+from sbev.filter import FilterConfig
 from sbev.geometry import se2_relative
 from sbev.io import atomic_write_json
 from sbev.localizer import Localizer
@@ -321,6 +322,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     results["config"] = {
         "suite": json.loads(suite.model_dump_json()),
         "map_build": json.loads(base_conf.model_dump_json()),
+        "filter": asdict(FilterConfig()),  # every replay's (the service's default)
         "bundles": {k: str(v[0]) for k, v in variants.items()},
         "map_nodes": len(base.manifest.nodes),
         "map_frames": int(len(split.node)),
