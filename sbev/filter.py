@@ -71,11 +71,14 @@ class FilterConfig:
     # simulator's INS by 1 + N(0, 0.5 %)), and the filter, taking it as truth, ran ahead or behind
     # by a steady lag wherever its measurements count for less than the odometry (sigmas of 0.5-1 m
     # along the road): highway same-run, one frame in five measured and the speed 1.5 % high, fused
-    # 0.30 m ahead of measurements 0.16 m behind. A fourth state, the factor the INS speed is
-    # multiplied by, starts at 1 with this sigma and walks by speed_scale_walk per sqrt(second)
-    # (0 sigma: no such state, the pose alone). It is kept across restarts: it belongs to the
+    # 0.30 m ahead of measurements 0.16 m behind (fused MAE 0.453 m; with this state 0.257 m, a
+    # replay). A fourth state, the factor the INS speed is multiplied by, starts at 1 with this
+    # sigma (a calibrated odometry errs within a percent; with 2 % the fixes, trusted more along the
+    # road while the factor is unsure, pulled the highway's drives further) and walks by
+    # speed_scale_walk per sqrt(second) (0 sigma: no such state, the pose alone). Only S-BEV
+    # measurements teach it (see update_gnss). It is kept across restarts: it belongs to the
     # vehicle, not to where the filter thinks the vehicle is.
-    speed_scale_sigma: float = 0.02
+    speed_scale_sigma: float = 0.01
     speed_scale_walk: float = 1e-4
     speed_scale_bounds: tuple[float, float] = (0.8, 1.2)  # never outside: a factor this far off is a bug
 
@@ -221,7 +224,9 @@ class LocalizationFilter:
             Q[self._k, self._k] = c.speed_scale_walk**2 * dt
         self._ekf.P = F @ self._ekf.P @ F.T + Q
 
-    def _gated_update(self, z: np.ndarray, H: np.ndarray, R: np.ndarray) -> bool:
+    def _gated_update(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, scale_learns: bool = True) -> bool:
+        """Fuse ``z`` unless its Mahalanobis distance fails the gate. With ``scale_learns`` False the
+        speed scale is a consider state (Schmidt): its uncertainty weighs in, its value is left as it is."""
         hx = H @ self._ekf.x
         y = _residual(z.reshape(-1, 1).copy(), hx)
         S = H @ self._ekf.P @ H.T + R
@@ -229,7 +234,14 @@ class LocalizationFilter:
         if d2 > self.config.gate_chi2[len(z)]:
             self.rejected += 1
             return False
-        self._ekf.update(z.reshape(-1, 1), lambda _x: H, lambda x: H @ x, R=R, residual=_residual)
+        if scale_learns or self._k is None:
+            self._ekf.update(z.reshape(-1, 1), lambda _x: H, lambda x: H @ x, R=R, residual=_residual)
+        else:  # the gain's row of the scale zeroed; the Joseph form keeps P right for any gain
+            K = self._ekf.P @ H.T @ np.linalg.inv(S)
+            K[self._k] = 0.0
+            I_KH = np.eye(self.dim) - K @ H
+            self._ekf.x = self._ekf.x + K @ y
+            self._ekf.P = I_KH @ self._ekf.P @ I_KH.T + K @ R @ K.T
         self._ekf.x[2, 0] = wrap_angle(self._ekf.x[2, 0])
         if self._k is not None:
             self._ekf.x[self._k, 0] = float(np.clip(self._ekf.x[self._k, 0], *self.config.speed_scale_bounds))
@@ -295,7 +307,11 @@ class LocalizationFilter:
         self.gnss_fixes += 1
         self.gnss_innovation_m += (innovation - self.gnss_innovation_m) / min(self.gnss_fixes, c.gnss_drift_fixes)
         H = np.eye(2, self.dim)
-        accepted = self._gated_update(xy_m, H, np.eye(2) * (sigma_m * c.gnss_sigma_scale) ** 2)
+        # fixes do not teach the speed scale: their bias drifts (1.5 m over a minute, the simulator's),
+        # and a drifting bias reads as a speed error (the GNSS baseline, highway rain: fused
+        # longitudinal 1.29 m without the scale, 1.76 m with fixes teaching it, 1.46 m as here;
+        # the urban ORB baseline's same-run lateral 0.47 -> 1.10 m with fixes teaching it)
+        accepted = self._gated_update(xy_m, H, np.eye(2) * (sigma_m * c.gnss_sigma_scale) ** 2, scale_learns=False)
         self.gnss_rejected_in_row = 0 if accepted else self.gnss_rejected_in_row + 1
         drifted = (
             c.gnss_drift_sigmas > 0

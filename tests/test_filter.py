@@ -424,6 +424,18 @@ def test_the_odometrys_speed_scale_is_learnt_and_its_lag_removed():
     assert np.allclose(f._ekf.P[:3, 3], 0.0)  # ... uncorrelated with the new pose
 
 
+def test_gnss_fixes_do_not_teach_the_speed_scale_but_weigh_its_doubt():
+    truth, t = drive(300, v=25.0, w=0.0)
+    f = LocalizationFilter()
+    for k in range(len(t)):
+        if k:
+            f.predict(t[k], 25.0, 0.0)
+        f.update_gnss(t[k], truth[k, :2] + [0.01 * k, 0.0], 1.66)  # a bias drifting ahead, 0.1 m/s
+    assert f.speed_scale[0] == 1.0 and f.speed_scale[1] >= 0.01  # its value held, its doubt only grew (the walk)
+    assert f.x[0] - truth[-1, 0] > 1.0  # the pose follows the fixes
+    assert np.all(np.linalg.eigvalsh(f._ekf.P) > 0)
+
+
 def held_off_by_agreeing_measurements(
     offset_long_m: float, fix_bias_m: float, config: FilterConfig | None = None, n: int = 200
 ) -> LocalizationFilter:
