@@ -73,8 +73,8 @@ class FilterConfig:
     # along the road): highway same-run, one frame in five measured and the speed 1.5 % high, fused
     # 0.30 m ahead of measurements 0.16 m behind (fused MAE 0.453 m; with this state 0.257 m, a
     # replay). A fourth state, the factor the INS speed is multiplied by, starts at 1 with this
-    # sigma (a calibrated odometry errs within a percent; with 2 % the fixes, trusted more along the
-    # road while the factor is unsure, pulled the highway's drives further) and walks by
+    # sigma (a calibrated odometry errs within a percent; with 2 %, replays of the three suites' 12
+    # tests: highway rain 99.55 -> 99.33 %, their fused longitudinal MAE summed 1.447 m, not 1.399) and walks by
     # speed_scale_walk per sqrt(second) (0 sigma: no such state, the pose alone). Only S-BEV
     # measurements teach it (see update_gnss). It is kept across restarts: it belongs to the
     # vehicle, not to where the filter thinks the vehicle is.
