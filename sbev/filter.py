@@ -173,13 +173,10 @@ class LocalizationFilter:
 
     def _init(self, x: np.ndarray, sigma_xy: float, sigma_theta: float) -> None:
         """A new pose; the speed scale factor and its variance kept, uncorrelated with the pose."""
-        keep = self._ekf.P.copy()
+        diag = [sigma_xy**2, sigma_xy**2, sigma_theta**2] + ([] if self._k is None else [self._ekf.P[self._k, self._k]])
         self._ekf.x[:3, 0] = np.asarray(x, dtype=np.float64)
         self._ekf.x[2, 0] = wrap_angle(self._ekf.x[2, 0])
-        self._ekf.P = np.zeros((self.dim, self.dim))
-        self._ekf.P[:3, :3] = np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
-        if self._k is not None:
-            self._ekf.P[self._k, self._k] = keep[self._k, self._k]
+        self._ekf.P = np.diag(diag)
         self.initialised = True
         self.anchored, self.held, self.held_t_s = False, None, None
         self.gnss_innovation_m, self.gnss_fixes = np.zeros(2), 0
