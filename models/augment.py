@@ -1,5 +1,5 @@
-"""Augmentations. S-BEV: rotation and shifts are exact in a bird's-eye view, so the relative-pose
-label is corrected by the same motion. Images: photometric only (the segmenter must not learn
+"""Augmentations. S-BEV: rotation and shifts are exact in a bird's-eye view (``sbev.bev.warp_sbev``),
+so the relative-pose label is corrected by the same motion. Images: photometric only (the segmenter must not learn
 other weathers from their pictures)."""
 
 from __future__ import annotations
@@ -8,32 +8,6 @@ import cv2
 import numpy as np
 
 from models.config import PhotometricConf
-from sbev.bev import BevSpec
-from sbev.register import pix_from_vehicle
-
-
-def warp_sbev(
-    raster: np.ndarray, spec: BevSpec, delta: np.ndarray, interpolation: int = cv2.INTER_NEAREST
-) -> np.ndarray:
-    """The S-BEV seen from a vehicle moved by ``delta`` = (dx, dy, dtheta) in its own frame.
-
-    A point p' in the new frame is ``delta * p'`` in the old one; the new pose relative to any
-    node is ``rel * delta``. ``raster`` is (S, S) class ids (nearest) or (S, S, C) float maps
-    (pass ``cv2.INTER_LINEAR``).
-    """
-    c, s = np.cos(delta[2]), np.sin(delta[2])
-    old_from_new = np.array([[c, -s, delta[0]], [s, c, delta[1]], [0.0, 0.0, 1.0]])
-    pix = pix_from_vehicle(spec)
-    src_from_dst = pix @ old_from_new @ np.linalg.inv(pix)
-    n = spec.size_px
-    return cv2.warpAffine(
-        raster,
-        src_from_dst[:2],
-        (n, n),
-        flags=interpolation | cv2.WARP_INVERSE_MAP,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=0,
-    )
 
 
 def random_delta(rng: np.random.Generator, rotate_deg: float, lateral_m: float, longitudinal_m: float) -> np.ndarray:

@@ -21,10 +21,11 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from models.augment import photometric, random_delta, warp_sbev
+from models.augment import photometric, random_delta
 from models.config import MapBuildConfig
 from models.losses import node_contrastive
 from models.nets import AutoEncoder, Regressor, SegNet
+from sbev.bev import warp_sbev
 from sbev.bundle import write_bundle
 from sbev.camera import resize_nearest
 from sbev.dashes import PEAK_KEY, PERIOD_KEY, dash_period
@@ -536,6 +537,8 @@ def _evaluate(
         est = se2_compose(nodes_map[node], rel)
         topo = TopoMap(nodes_map, TopoConfig(translation_m=conf.topo_translation_m, heading_deg=conf.topo_heading_deg))
         if len(keyframes):  # the localizer's second step, as it runs without a prior
+            # its keyframes as seen, not filled (sbev.keyframe_fill) as the localizer's are: the fill
+            # came after maps were cached by this build's key, and these errors are the covariance's
             kf_poses = frames.poses_map[keyframes]
             refiner = KeyframeRefiner(
                 sbev[keyframes],

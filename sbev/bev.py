@@ -16,6 +16,7 @@ import struct
 from collections import deque
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -55,6 +56,37 @@ class BevSpec(BaseModel):
 
 _MAX_THIN_LEVEL = 4  # thin by at most 2**4 = 16 pixels in u and in v
 _min_depth_cache: dict[tuple, np.ndarray] = {}
+
+
+def pix_from_vehicle(spec: BevSpec) -> np.ndarray:
+    """3x3 affine: vehicle (x, y) m -> raster (col, row) with pixel centres at integers (the
+    vehicle at the bottom centre, looking up the raster)."""
+    n, m = spec.size_px, spec.m_per_px
+    return np.array([[0.0, -1.0 / m, n / 2 - 0.5], [-1.0 / m, 0.0, n - 0.5], [0.0, 0.0, 1.0]])
+
+
+def warp_sbev(
+    raster: np.ndarray, spec: BevSpec, delta: np.ndarray, interpolation: int = cv2.INTER_NEAREST
+) -> np.ndarray:
+    """The S-BEV seen from a vehicle moved by ``delta`` = (dx, dy, dtheta) in its own frame.
+
+    A point p' in the new frame is ``delta * p'`` in the old one; the new pose relative to any
+    node is ``rel * delta``. ``raster`` is (S, S) class ids (nearest) or (S, S, C) float maps
+    (pass ``cv2.INTER_LINEAR``).
+    """
+    c, s = np.cos(delta[2]), np.sin(delta[2])
+    old_from_new = np.array([[c, -s, delta[0]], [s, c, delta[1]], [0.0, 0.0, 1.0]])
+    pix = pix_from_vehicle(spec)
+    src_from_dst = pix @ old_from_new @ np.linalg.inv(pix)
+    n = spec.size_px
+    return cv2.warpAffine(
+        raster,
+        src_from_dst[:2],
+        (n, n),
+        flags=interpolation | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
 
 
 def _trailing_levels(n: int) -> np.ndarray:

@@ -21,6 +21,7 @@ import numpy as np
 from sbev.bundle import Bundle, BundleError
 from sbev.errors import BevError
 from sbev.geometry import se2_compose, se2_relative, wrap_angle
+from sbev.keyframe_fill import KeyframeFillConfig
 from sbev.register import FinePoseConfig, KeyframeCoarse, KeyframeRefiner, Registrar
 from sbev.topo import TopoConfig, TopoMap
 
@@ -210,6 +211,7 @@ class Localizer:
         fine_pose: str | None = None,
         min_filled_share: float = MIN_FILLED_SHARE,
         keyframe_coarse: KeyframeCoarse = "each",
+        keyframe_fill: KeyframeFillConfig | None = KeyframeFillConfig(),
     ):
         import faiss
         import onnxruntime as ort
@@ -253,6 +255,7 @@ class Localizer:
                 m.fine_pose.keyframes,
                 relocalize_deg=m.fine_pose.search.search_deg,
                 coarse=keyframe_coarse,
+                fill=keyframe_fill,
             )
             self._keyframes_of_node = keyframes_by_node(self.topo, keyframes[1])
         opts = ort.SessionOptions()

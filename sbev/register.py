@@ -27,9 +27,10 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from sbev.bev import BevSpec
+from sbev.bev import BevSpec, pix_from_vehicle
 from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_compose, se2_relative, se2_weighted_mean
+from sbev.keyframe_fill import KeyframeFillConfig, fill_from_behind
 
 # class id -> group (0 = not scored). Classes a segmenter confuses in bad weather share a group;
 # few groups keep the DFTs few. Lane markings have their own: they are the long thin lines that fix
@@ -236,13 +237,6 @@ class Registration:
 def class_groups(class_names: tuple[str, ...]) -> np.ndarray:
     """Lookup table class id -> group id (0: not scored), for a map's class table."""
     return np.array([_GROUPS_BY_NAME.get(n, 0) for n in class_names], np.uint8)
-
-
-def pix_from_vehicle(spec: BevSpec) -> np.ndarray:
-    """3x3 affine: vehicle (x, y) m -> raster (col, row) with pixel centres at integers (the
-    vehicle at the bottom centre, looking up the raster)."""
-    n, m = spec.size_px, spec.m_per_px
-    return np.array([[0.0, -1.0 / m, n / 2 - 0.5], [-1.0 / m, 0.0, n - 0.5], [0.0, 0.0, 1.0]])
 
 
 def _move(raster: np.ndarray, spec: BevSpec, theta_rad: float, shift_rc: tuple[int, int] = (0, 0)) -> np.ndarray:
@@ -822,7 +816,8 @@ class KeyframeFit(NamedTuple):
 
 
 class KeyframeRefiner:
-    """The second registration step (``KeyframeConfig``) over a map's keyframes."""
+    """The second registration step (``KeyframeConfig``) over a map's keyframes, filled from the
+    keyframes behind them where ``fill`` is given (``sbev.keyframe_fill``)."""
 
     def __init__(
         self,
@@ -833,11 +828,14 @@ class KeyframeRefiner:
         conf: KeyframeConfig,
         relocalize_deg: float = 0.0,
         coarse: KeyframeCoarse = "each",
+        fill: KeyframeFillConfig | None = None,
     ):
         if len(rasters) != len(poses_map) or poses_map.shape[1:] != (3,):
             raise BevError(f"keyframes: {len(rasters)} rasters but poses of shape {poses_map.shape}")
         self.poses_map = np.asarray(poses_map, np.float64)
         self.conf = conf
+        if fill is not None:
+            rasters = fill_from_behind(rasters, self.poses_map, spec, fill)
         # "nearest": the near step searches headings against the nearest keyframe alone, the others
         # at its heading (their coarse pass is most of a tracked frame's time: 17 -> 12 ms a frame
         # on KITTI 00, raw lateral error +3 mm; the README's service section)

@@ -4,8 +4,7 @@ window is respected, bad shapes are refused."""
 import numpy as np
 import pytest
 
-from models.augment import warp_sbev
-from sbev.bev import BevSpec
+from sbev.bev import BevSpec, warp_sbev
 from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_compose
 from sbev.labels import SBEV_CLASSES

@@ -137,7 +137,15 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                 "say where along the road one stands taken, then the near step from its pose (all of it again with "
                 f"mismatch weight {kf.relocalize_mismatch_weight:g} where that pose "
                 "disagrees with its nearest keyframe on more than "
-                f"{kf.relocalize_disagreement:g} of the cells both fill); while the "
+                f"{kf.relocalize_disagreement:g} of the cells both fill)"
+                + (
+                    f"; each keyframe's empty cells outside the map's footprint (cells filled in over "
+                    f"{suite.keyframe_fill.footprint_share:g} of the keyframes) filled from the keyframes up to "
+                    f"{suite.keyframe_fill.behind_m:g} m behind it"
+                    if suite.keyframe_fill is not None
+                    else ""
+                )
+                + "; while the "
                 "filter's position sigma is below "
                 f"{suite.track.direct_max_sigma_m:g} m and its heading sigma below "
                 f"{suite.track.direct_max_sigma_deg:g}°, straight against the keyframes near its prediction "

@@ -281,7 +281,9 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     t = time.perf_counter()
     results: dict = {"tests": {}, "fine_pose": {}, "ablations": {}, "baselines": {}, "retrieval": {}, "oracle": {}}
     runs: dict[str, TestRun] = {}
-    loc = Localizer(base, k=max(5, suite.track.vote_k), keyframe_coarse=suite.keyframe_coarse)
+    loc = Localizer(
+        base, k=max(5, suite.track.vote_k), keyframe_coarse=suite.keyframe_coarse, keyframe_fill=suite.keyframe_fill
+    )
     mapf = _map_frames(cache, base, map_paths, split, progress) if set(suite.baselines) - {"gnss"} else None
     for test in tests:
         _log(progress, f"test {test.name}: {len(test.scored)} frames")
@@ -310,7 +312,12 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
         if name == "base":
             continue
         bundle = load_bundle(path)
-        vloc = Localizer(bundle, k=max(5, suite.track.vote_k), keyframe_coarse=suite.keyframe_coarse)
+        vloc = Localizer(
+            bundle,
+            k=max(5, suite.track.vote_k),
+            keyframe_coarse=suite.keyframe_coarse,
+            keyframe_fill=suite.keyframe_fill,
+        )
         section = results["oracle"] if oracle else results["ablations"]
         section[name.removeprefix("oracle:")] = {}
         for test in tests:

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from sbev.errors import ConfigError, validation_message
 from sbev.io import read_json_object
+from sbev.keyframe_fill import KeyframeFillConfig
 from sbev.register import KeyframeCoarse
 from sbev.tracking import TrackConfig
 
@@ -104,6 +105,11 @@ class Suite(_Strict):
     track: TrackConfig = TrackConfig()
     keyframe_coarse: KeyframeCoarse = Field(
         "each", description="registration's near step: heading search against each keyframe or the nearest alone"
+    )
+    keyframe_fill: KeyframeFillConfig | None = Field(
+        KeyframeFillConfig(),
+        description="registration's keyframes filled from those behind them outside the map's footprint "
+        "(sbev.keyframe_fill); null: each keyframe as it saw",
     )
     retrieval_rows: bool = Field(True, description="measure nn, vote, gated and gated+vote as separate rows")
     baselines: list[Literal["gnss", "sbev-pixels", "rgb-global", "orb"]] = list(BASELINES)

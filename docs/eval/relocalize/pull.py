@@ -7,7 +7,10 @@ remove is the segmenter's (diagnostic behind the README's pixel-centre figures; 
 package).
 
     python docs/eval/relocalize/pull.py BUNDLE MAP_DRIVE DRIVE EVERY [--oracle none depth labels depth+labels]
-        [--cache DIR]
+        [--cache DIR] [--no-fill]
+
+The keyframes are filled from those behind them as the localizer fills them (``sbev.keyframe_fill``)
+unless ``--no-fill``.
 
 The keyframes are the bundle's poses with S-BEVs recomputed from the mapping drive's frames at
 those poses (the eval's S-BEV cache, INS odometry), so even without an oracle they match the
@@ -25,6 +28,7 @@ from sbev.bundle import load_bundle
 from sbev.datasets import open_drive
 from sbev.evaluation.cache import bundle_sbevs
 from sbev.geometry import se2_relative
+from sbev.keyframe_fill import KeyframeFillConfig
 from sbev.register import KeyframeRefiner
 
 ORACLES = {"none": (), "depth": ("depth",), "labels": ("labels",), "depth+labels": ("depth", "labels")}
@@ -38,6 +42,7 @@ def main() -> None:
     ap.add_argument("every", type=int)
     ap.add_argument("--oracle", nargs="+", choices=list(ORACLES), default=["none"])
     ap.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
+    ap.add_argument("--no-fill", action="store_true", help="each keyframe as it saw (no sbev.keyframe_fill)")
     args = ap.parse_args()
     bundle = load_bundle(args.bundle)
     m = bundle.manifest
@@ -55,7 +60,12 @@ def main() -> None:
         mapping_sbevs, _ = bundle_sbevs(args.cache, args.map_drive, bundle, oracle, "ins", False, side="map")
         sbevs, _ = bundle_sbevs(args.cache, args.drive, bundle, oracle, "ins", False, side="query")
         refiner = KeyframeRefiner(
-            mapping_sbevs[frame_of_keyframe], keyframes_map, m.bev_spec, m.class_names, m.fine_pose.keyframes
+            mapping_sbevs[frame_of_keyframe],
+            keyframes_map,
+            m.bev_spec,
+            m.class_names,
+            m.fine_pose.keyframes,
+            fill=None if args.no_fill else KeyframeFillConfig(),
         )
         found = refiner.register(sbevs[sampled], truth).poses_map
         ok = np.isfinite(found).all(axis=1)
