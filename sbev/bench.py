@@ -12,7 +12,7 @@ import numpy as np
 
 from sbev.bev import BevAccumulator, BevSpec, project_to_vehicle
 from sbev.camera import RIG_PRESETS
-from sbev.register import KeyframeCoarse
+from sbev.localizer import LocalizerOptions
 from sbev.scenes import PlanarStreet
 from sbev.stereo import StereoConfig, StereoMatcher, bad_pixel_rate, end_point_error
 
@@ -109,7 +109,7 @@ def _stats_ms(ms: np.ndarray) -> dict:
 
 
 def bench_localize(
-    map_path: Path, drive_path: Path, cache: Path, keyframe_coarse: KeyframeCoarse = "each", progress: bool = True
+    map_path: Path, drive_path: Path, cache: Path, options: LocalizerOptions = LocalizerOptions(), progress: bool = True
 ) -> dict:
     """A drive's S-BEVs (the map's camera pipeline, cached as ``sbev eval`` caches them) through
     one session's ``track_step``, one thread, with its INS and GNSS: server time per frame by the
@@ -126,7 +126,7 @@ def bench_localize(
 
     bundle = load_bundle(map_path)
     drive = open_drive(drive_path)
-    loc = Localizer(bundle, keyframe_coarse=keyframe_coarse)
+    loc = Localizer(bundle, options=options)
     rasters, camera_ms = bundle_sbevs(cache, drive_path, bundle, (), drive.deployed_odometry(), progress, side="query")
     run = replay(loc, drive, TrackConfig(), rasters=rasters)
     measured = run.node >= 0
@@ -135,7 +135,8 @@ def bench_localize(
         "drive": str(drive_path),
         "frames": len(drive),
         "fine_pose": loc.fine_pose,
-        "keyframe_coarse": keyframe_coarse,
+        "keyframe_coarse": options.keyframe_coarse,
+        "options": options.model_dump(),
         "ms_per_frame": _stats_ms(run.ms),
         "ms_direct": _stats_ms(run.ms[measured & run.direct]),
         "ms_node_step": _stats_ms(run.ms[measured & ~run.direct]),

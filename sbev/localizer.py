@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import get_args
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from sbev.bundle import Bundle, BundleError
 from sbev.errors import BevError
@@ -94,6 +95,35 @@ def nodes_in_prior(
 HEADING_UNKNOWN_RAD = 1.0
 
 FINE_POSES: tuple[str, ...] = get_args(FinePoseConfig.model_fields["method"].annotation)
+
+
+class LocalizerOptions(BaseModel):
+    """How a map is served, beside what the map itself says: a user's run-time choices, one object
+    from the CLI, a suite or the service's settings down to every ``Localizer`` (the server's and
+    its tracking workers' alike). Changing them never changes a map or its cache key."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    fine_pose: str | None = Field(None, description="regressor or register; None: the map's own (its manifest)")
+    keyframe_coarse: KeyframeCoarse = Field(
+        "each", description="registration's near step: heading search against each keyframe, or the nearest alone"
+    )
+    keyframe_fill: KeyframeFillConfig | None = Field(
+        KeyframeFillConfig(),
+        description="keyframes filled from those behind them where the map's camera rarely sees "
+        "(sbev.keyframe_fill); None: each keyframe as it saw",
+    )
+
+    @classmethod
+    def from_flags(
+        cls, fine_pose: str | None = None, keyframe_coarse: KeyframeCoarse = "each", keyframe_fill: bool = True
+    ) -> LocalizerOptions:
+        """The options a command line or an environment variable gives: the fill on (its defaults) or off."""
+        return cls(
+            fine_pose=fine_pose,
+            keyframe_coarse=keyframe_coarse,
+            keyframe_fill=KeyframeFillConfig() if keyframe_fill else None,
+        )
 
 
 def prior_window(
@@ -208,10 +238,8 @@ class Localizer:
         bundle: Bundle,
         intra_op_threads: int = 1,
         k: int = 5,
-        fine_pose: str | None = None,
+        options: LocalizerOptions = LocalizerOptions(),
         min_filled_share: float = MIN_FILLED_SHARE,
-        keyframe_coarse: KeyframeCoarse = "each",
-        keyframe_fill: KeyframeFillConfig | None = KeyframeFillConfig(),
     ):
         import faiss
         import onnxruntime as ort
@@ -224,7 +252,8 @@ class Localizer:
         self.row_to_node = bundle.row_to_node()
         self.k = max(1, min(k, m.faiss_rows))
         self.scale_m = float(m.training.get("pose_scale_m", 1.0))
-        self.fine_pose = fine_pose or m.fine_pose.method
+        self.options = options
+        self.fine_pose = options.fine_pose or m.fine_pose.method
         self.min_filled_share = float(min_filled_share)
         if self.fine_pose not in FINE_POSES:
             raise BevError(f"fine pose {self.fine_pose!r}: known are {', '.join(FINE_POSES)}")
@@ -254,8 +283,8 @@ class Localizer:
                 m.class_names,
                 m.fine_pose.keyframes,
                 relocalize_deg=m.fine_pose.search.search_deg,
-                coarse=keyframe_coarse,
-                fill=keyframe_fill,
+                coarse=options.keyframe_coarse,
+                fill=options.keyframe_fill,
             )
             self._keyframes_of_node = keyframes_by_node(self.topo, keyframes[1])
         opts = ort.SessionOptions()

@@ -28,8 +28,7 @@ from sbev.bev import BevSpec
 from sbev.bundle import Bundle, BundleError, load_bundle, sha256_file
 from sbev.errors import SbevError
 from sbev.io import atomic_write_json
-from sbev.localizer import Localizer
-from sbev.register import KeyframeCoarse
+from sbev.localizer import Localizer, LocalizerOptions
 from sbev.stereo import StereoConfig
 from service.errors import Conflict, Invalid, NotFound
 from service.track_pool import MapRecipe
@@ -45,12 +44,11 @@ class MapRuntime:
     segmenter: object | None  # an OnnxSegmenter, or None for a map built on label images
     stereo: StereoConfig
     node_average: np.ndarray | None
-    fine_pose: str | None = None  # the store's override of the map's own (None: the map's)
-    keyframe_coarse: KeyframeCoarse = "each"
+    options: LocalizerOptions = LocalizerOptions()  # the store's, for every version alike
 
     def recipe(self) -> MapRecipe:
         """What a tracking worker process needs to open this version the same way."""
-        return MapRecipe(self.bundle.root, self.version, self.fine_pose, self.keyframe_coarse)
+        return MapRecipe(self.bundle.root, self.version, self.options)
 
     @property
     def map_id(self) -> str:
@@ -65,11 +63,9 @@ class MapRuntime:
         return len(self.bundle.manifest.class_names)
 
 
-def open_runtime(
-    version: int, bundle: Bundle, fine_pose: str | None = None, keyframe_coarse: KeyframeCoarse = "each"
-) -> MapRuntime:
+def open_runtime(version: int, bundle: Bundle, options: LocalizerOptions = LocalizerOptions()) -> MapRuntime:
     """Start the models and index and run one probe inference through all of them."""
-    localizer = Localizer(bundle, intra_op_threads=1, fine_pose=fine_pose, keyframe_coarse=keyframe_coarse)
+    localizer = Localizer(bundle, intra_op_threads=1, options=options)
     segmenter = bundle.segmenter(intra_op_threads=1)
     n = localizer.spec.size_px
     try:
@@ -79,16 +75,15 @@ def open_runtime(
         stereo = bundle.manifest.stereo_config("query")  # the frames it is sent are queries
     except (SbevError, ValueError) as exc:
         raise BundleError(f"{bundle.source}: probe inference failed ({exc})") from None
-    return MapRuntime(version, bundle, localizer, segmenter, stereo, bundle.node_average(), fine_pose, keyframe_coarse)
+    return MapRuntime(version, bundle, localizer, segmenter, stereo, bundle.node_average(), options)
 
 
 class MapStore:
     """Thread-safe; mutations are serialised by one lock, reads of the active map take none."""
 
-    def __init__(self, root: Path, fine_pose: str | None = None, keyframe_coarse: KeyframeCoarse = "each"):
+    def __init__(self, root: Path, options: LocalizerOptions = LocalizerOptions()):
         self.root = Path(root)
-        self.fine_pose = fine_pose  # None: each map's own
-        self.keyframe_coarse = keyframe_coarse
+        self.options = options  # how every version is served (its fine_pose None: each map's own)
         (self.root / "versions").mkdir(parents=True, exist_ok=True)
         (self.root / "incoming").mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
@@ -124,9 +119,7 @@ class MapStore:
             else:  # extracted into tmp and validated there, once
                 bundle = load_bundle(archive, workdir=Path(tmp))
                 staged = bundle.root
-            open_runtime(
-                0, bundle, self.fine_pose, self.keyframe_coarse
-            )  # probe: refuse a map that cannot answer a frame
+            open_runtime(0, bundle, self.options)  # probe: refuse a map that cannot answer a frame
             digest = sha256_file(archive) if archive.is_file() else None
             with self._lock:
                 version = self._next_version()
@@ -204,7 +197,7 @@ class MapStore:
 
     def _open(self, version: int) -> MapRuntime:
         try:
-            return open_runtime(version, load_bundle(self._dir(version)), self.fine_pose, self.keyframe_coarse)
+            return open_runtime(version, load_bundle(self._dir(version)), self.options)
         except BundleError as exc:
             raise Invalid(f"map version {version}: {exc}") from None
 

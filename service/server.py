@@ -18,9 +18,7 @@ log = logging.getLogger("sbev.server")
 
 
 def build_engine(settings: Settings) -> Engine:
-    maps = MapStore(
-        settings.map_store, None if settings.fine_pose == "map" else settings.fine_pose, settings.keyframe_coarse
-    )
+    maps = MapStore(settings.map_store, settings.localizer_options())
     if settings.map is not None:
         version = maps.import_if_new(settings.map)
         if maps.active is None or maps.active.version != version:

@@ -10,6 +10,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from sbev.errors import validation_message
+from sbev.localizer import LocalizerOptions
 from sbev.register import KeyframeCoarse
 from service.errors import SettingsError
 
@@ -62,6 +63,11 @@ class Settings(BaseSettings):
         description="registration's near step: a coarse heading search against each keyframe, or against the "
         "nearest alone (about 30 % less server time per tracked frame, a few mm more lateral error)",
     )
+    keyframe_fill: bool = Field(
+        True,
+        description="fill the keyframes from those behind them where the map's camera rarely sees "
+        "(sbev.keyframe_fill): for clients whose camera sees wider or less far than the map's",
+    )
 
     @field_validator("api_keys", mode="before")
     @classmethod
@@ -82,6 +88,11 @@ class Settings(BaseSettings):
         if self.admin and (self.admin_token is None or not self.admin_token.get_secret_value()):
             raise ValueError("admin endpoints are enabled but SBEV_ADMIN_TOKEN is not set")
         return self
+
+    def localizer_options(self) -> LocalizerOptions:
+        """How the map store serves every map version (``fine_pose`` "map": each map's own)."""
+        fine_pose = None if self.fine_pose == "map" else self.fine_pose
+        return LocalizerOptions.from_flags(fine_pose, self.keyframe_coarse, self.keyframe_fill)
 
 
 def load_settings(**overrides) -> Settings:

@@ -26,8 +26,7 @@ import numpy as np
 
 from sbev.bundle import load_bundle
 from sbev.filter import LocalizationFilter
-from sbev.localizer import Localizer, Measurement
-from sbev.register import KeyframeCoarse
+from sbev.localizer import Localizer, LocalizerOptions, Measurement
 from sbev.tracking import StepResult, TrackConfig, track_step
 from service.errors import Unavailable
 from service.threads import configure_threads
@@ -42,8 +41,7 @@ class MapRecipe:
 
     root: Path
     version: int
-    fine_pose: str | None
-    keyframe_coarse: KeyframeCoarse
+    options: LocalizerOptions
 
 
 @dataclass(frozen=True)
@@ -101,12 +99,7 @@ def _localizer(recipe: MapRecipe) -> Localizer:
     key = (str(recipe.root), recipe.version)
     got = _localizers.get(key)
     if got is None:
-        got = Localizer(
-            load_bundle(recipe.root),
-            intra_op_threads=1,
-            fine_pose=recipe.fine_pose,
-            keyframe_coarse=recipe.keyframe_coarse,
-        )
+        got = Localizer(load_bundle(recipe.root), intra_op_threads=1, options=recipe.options)
         _localizers[key] = got
         while len(_localizers) > _LOCALIZERS_KEPT:
             _localizers.popitem(last=False)

@@ -118,8 +118,8 @@ def test_bench_localize_times_each_step_with_the_accuracy_it_bought(tiny_bundle,
     from sbev.datasets import open_drive
 
     frames = len(open_drive(tiny_drive))
-    for coarse in ("each", "nearest"):  # the second run reuses the S-BEVs cached by the first
-        out = tmp_path / f"{coarse}.json"
+    for coarse, fill in (("each", "--keyframe-fill"), ("nearest", "--no-keyframe-fill")):  # the second run reuses
+        out = tmp_path / f"{coarse}.json"  # the S-BEVs cached by the first
         r = sbev(
             "bench",
             "localize",
@@ -133,9 +133,11 @@ def test_bench_localize_times_each_step_with_the_accuracy_it_bought(tiny_bundle,
             tmp_path / "c",
             "--keyframe-coarse",
             coarse,
+            fill,
         )
         got = json.loads(out.read_text())
         assert got["keyframe_coarse"] == coarse and got["frames"] == frames and "node accuracy" in r.stdout
+        assert (got["options"]["keyframe_fill"] is None) == (fill == "--no-keyframe-fill")
         assert got["ms_per_frame"]["frames"] == frames and got["ms_per_frame"]["p50"] > 0
         assert got["ms_direct"]["frames"] > frames // 2  # its own mapping drive: tracked once started
         assert got["ms_direct"]["frames"] + got["ms_node_step"]["frames"] <= frames

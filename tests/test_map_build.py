@@ -16,7 +16,7 @@ from sbev.bundle import BundleError, load_bundle
 from sbev.datasets import open_drive
 from sbev.errors import BevError, ConfigError, SbevError
 from sbev.geometry import angle_diff, se2_relative
-from sbev.localizer import Localizer, prior_window
+from sbev.localizer import Localizer, LocalizerOptions, prior_window
 from sbev.pipeline import drive_sbevs
 from sbev.register import KeyframeConfig
 from sbev.segmentation import OnnxSegmenter, OnnxSegmenterConfig
@@ -72,7 +72,7 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
     turned = np.abs(angle_diff(kf_poses[1:, 2], kf_poses[:-1, 2])) >= np.deg2rad(kc.spacing_deg) - 1e-9
     assert np.all(apart | turned)
     for method, suffix in (("regressor", ""), ("register", "_register")):
-        loc = Localizer(bundle, fine_pose=method)
+        loc = Localizer(bundle, options=LocalizerOptions(fine_pose=method))
         meas = loc.localize_batch(sbev[test])
         pred = np.array([x.node for x in meas])
         accuracy = np.mean(pred == frames.node[test])
@@ -315,9 +315,9 @@ def test_a_map_made_before_registration_localizes_with_its_regressor(bundle_path
     raster = np.ones((loc.spec.size_px,) * 2, np.uint8)  # filled: a blank one is refused
     assert loc.localize(raster).score is None
     with pytest.raises(BundleError, match="no measurement covariance for fine pose 'register'"):
-        Localizer(bundle, fine_pose="register")
+        Localizer(bundle, options=LocalizerOptions(fine_pose="register"))
     with pytest.raises(BevError, match="fine pose 'nope'"):
-        Localizer(bundle, fine_pose="nope")
+        Localizer(bundle, options=LocalizerOptions(fine_pose="nope"))
 
 
 def test_external_data_and_unsafe_archives_are_refused(bundle_path, tmp_path):

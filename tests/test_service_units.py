@@ -117,17 +117,32 @@ def test_the_localizer_settings_are_checked(monkeypatch, env, field, good, bad):
         load_settings()
 
 
-def test_the_localizer_settings_pick_each_maps_localizer(tiny_bundle, tmp_path):
+def test_the_localizer_settings_pick_each_maps_localizer(tiny_bundle, tmp_path, monkeypatch):
     from service.maps import MapStore
+    from service.settings import load_settings
 
-    for fine_pose, method in ((None, "register"), ("regressor", "regressor")):  # None: the map's own
-        store = MapStore(tmp_path / f"store-{method}", fine_pose)
+    for fine_pose, method in (("map", "register"), ("regressor", "regressor")):  # "map": the map's own
+        monkeypatch.setenv("SBEV_FINE_POSE", fine_pose)
+        store = MapStore(tmp_path / f"store-{method}", load_settings().localizer_options())
         store.activate(store.add_file(tiny_bundle, "test")["version"])
         loc = store.active.localizer
         assert loc.fine_pose == method and (loc.registrar is None) == (method == "regressor")
-    store = MapStore(tmp_path / "store-nearest", None, "nearest")
+    monkeypatch.setenv("SBEV_FINE_POSE", "map")
+    monkeypatch.setenv("SBEV_KEYFRAME_COARSE", "nearest")
+    monkeypatch.setenv("SBEV_KEYFRAME_FILL", "false")
+    options = load_settings().localizer_options()
+    store = MapStore(tmp_path / "store-nearest", options)
     store.activate(store.add_file(tiny_bundle, "test")["version"])
-    assert store.active.localizer.refiner.coarse == "nearest"
+    active = store.active
+    assert active.localizer.refiner.coarse == "nearest" and active.localizer.options.keyframe_fill is None
+    assert active.recipe().options == options  # the tracking workers open it the same way
+    # the fill on (the default) serves the keyframes filled: some cell differs from the map's own
+    monkeypatch.delenv("SBEV_KEYFRAME_FILL")
+    filled = MapStore(tmp_path / "store-filled", load_settings().localizer_options())
+    filled.activate(filled.add_file(tiny_bundle, "test")["version"])
+    assert filled.active.localizer.options.keyframe_fill is not None
+    as_seen = active.localizer.refiner._registrar._references
+    assert not np.array_equal(filled.active.localizer.refiner._registrar._references, as_seen)
 
 
 def test_the_server_and_a_client_match_stereo_frames_with_the_maps_query_settings(tiny_bundle, tiny_drive, tmp_path):

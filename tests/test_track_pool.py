@@ -13,7 +13,7 @@ from sbev.bundle import load_bundle
 from sbev.datasets import open_drive
 from sbev.errors import BevError
 from sbev.filter import LocalizationFilter
-from sbev.localizer import Localizer
+from sbev.localizer import Localizer, LocalizerOptions
 from sbev.tracking import TrackConfig
 from service.errors import Unavailable
 from service.track_pool import MapRecipe, StepInputs, TrackPool, step_bytes
@@ -36,7 +36,7 @@ def pool():
 
 
 def test_pool_steps_equal_in_process_steps(tiny_bundle, tiny_drive, tiny_sbevs, pool):
-    recipe = MapRecipe(tiny_bundle, 1, None, "each")
+    recipe = MapRecipe(tiny_bundle, 1, LocalizerOptions())
     localizer = Localizer(load_bundle(tiny_bundle))
     conf = TrackConfig()
     here = there = LocalizationFilter().to_bytes()
@@ -55,7 +55,7 @@ def test_pool_steps_equal_in_process_steps(tiny_bundle, tiny_drive, tiny_sbevs, 
 
 
 def test_pool_localize_equals_in_process(tiny_bundle, tiny_sbevs, pool):
-    recipe = MapRecipe(tiny_bundle, 1, None, "each")
+    recipe = MapRecipe(tiny_bundle, 1, LocalizerOptions())
     localizer = Localizer(load_bundle(tiny_bundle))
     for raster in tiny_sbevs[10:30:10]:
         a, b = localizer.localize(raster, 5), pool.localize(recipe, raster, 5)
@@ -64,14 +64,14 @@ def test_pool_localize_equals_in_process(tiny_bundle, tiny_sbevs, pool):
 
 
 def test_a_worker_error_arrives_as_the_core_error(tiny_bundle, pool):
-    recipe = MapRecipe(tiny_bundle, 1, None, "each")
+    recipe = MapRecipe(tiny_bundle, 1, LocalizerOptions())
     bad = StepInputs(0.1, 1.0, 0.0, np.zeros((7, 7), np.uint8), None, None)
     with pytest.raises(BevError, match="uint8 raster"):
         pool.step(recipe, TrackConfig(), LocalizationFilter().to_bytes(), bad)
 
 
 def test_a_dead_worker_fails_its_frame_and_the_pool_starts_anew(tiny_bundle, tiny_drive, tiny_sbevs):
-    recipe = MapRecipe(tiny_bundle, 1, None, "each")
+    recipe = MapRecipe(tiny_bundle, 1, LocalizerOptions())
     first = _inputs(open_drive(tiny_drive), tiny_sbevs, 1)[0]
     p = TrackPool(1)
     try:

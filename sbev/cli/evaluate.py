@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from sbev.errors import ConfigError
-from sbev.register import KeyframeCoarse
+from sbev.localizer import Localizer, LocalizerOptions
 
 
 def run_eval(suite_path: Path, out: Path, workers: int, cache: Path | None) -> None:
@@ -28,15 +28,13 @@ def run_localize(
     gated: bool,
     vote_k: int,
     gnss: bool,
-    fine_pose: str | None = None,
-    keyframe_coarse: KeyframeCoarse = "each",
+    options: LocalizerOptions = LocalizerOptions(),
 ) -> None:
     from sbev.bundle import load_bundle
     from sbev.datasets import open_drive
     from sbev.evaluation.metrics import end_to_end
     from sbev.evaluation.replay import replay
     from sbev.io import atomic_write_text
-    from sbev.localizer import Localizer
     from sbev.pipeline import drive_sbev_array
     from sbev.routes import tum_text
     from sbev.tracking import TrackConfig
@@ -45,9 +43,7 @@ def run_localize(
         raise ConfigError(f"--out {out}: write the trajectory to a .tum or .txt file")
     bundle = load_bundle(bundle_path)
     m = bundle.manifest
-    loc = Localizer(
-        bundle, k=max(5, vote_k), fine_pose=fine_pose, keyframe_coarse=keyframe_coarse
-    )  # before the slow part: a bad choice fails now
+    loc = Localizer(bundle, k=max(5, vote_k), options=options)  # before the slow part: a bad choice fails now
     drive = open_drive(drive_path)
     segmenter = bundle.segmenter()
     if segmenter is None:

@@ -27,6 +27,13 @@ KeyframeCoarseOption = Annotated[
     KeyframeCoarse,
     typer.Option(help="registration's near step: heading search against each keyframe, or the nearest alone"),
 ]
+KeyframeFillOption = Annotated[
+    bool,
+    typer.Option(
+        "--keyframe-fill/--no-keyframe-fill",
+        help="fill the keyframes from those behind them where the map's camera rarely sees (sbev.keyframe_fill)",
+    ),
+]
 bench_app = typer.Typer(no_args_is_help=True, help="Measured benchmarks, written as JSON.")
 app.add_typer(bench_app, name="bench")
 map_app = typer.Typer(no_args_is_help=True, help="Build, inspect and check map bundles.")
@@ -136,13 +143,16 @@ def bench_localize_cmd(
     drive: Annotated[Path, typer.Option(help="drive of the map's world (vKITTI2 or KITTI layout)")],
     cache: Annotated[Path | None, typer.Option(help="S-BEV cache, shared with sbev eval")] = None,
     keyframe_coarse: KeyframeCoarseOption = "each",
+    keyframe_fill: KeyframeFillOption = True,
 ) -> None:
     """Server time of one session's S-BEV frames, by step (direct or node step), with the accuracy."""
     from sbev.bench import bench_localize
     from sbev.evaluation.cache import default_cache_dir
     from sbev.io import atomic_write_json
+    from sbev.localizer import LocalizerOptions
 
-    result = bench_localize(map_path, drive, cache or default_cache_dir(), keyframe_coarse)
+    options = LocalizerOptions.from_flags(keyframe_coarse=keyframe_coarse, keyframe_fill=keyframe_fill)
+    result = bench_localize(map_path, drive, cache or default_cache_dir(), options)
     atomic_write_json(json_path, result)
     acc = result.get("node_accuracy")
     p50 = {k: "-" if result[k]["p50"] is None else f"{result[k]['p50']:.1f} ms" for k in ("ms_direct", "ms_node_step")}
@@ -333,11 +343,14 @@ def localize_cmd(
         str | None, typer.Option(help="regressor or register (default: the map's own, see its manifest)")
     ] = None,
     keyframe_coarse: KeyframeCoarseOption = "each",
+    keyframe_fill: KeyframeFillOption = True,
 ) -> None:
     """Localize every frame of a drive against a map and write the trajectory (TUM, for evo)."""
     from sbev.cli.evaluate import run_localize
+    from sbev.localizer import LocalizerOptions
 
-    run_localize(bundle, drive, out, use_filter, gated, vote_k, gnss, fine_pose, keyframe_coarse)
+    options = LocalizerOptions.from_flags(fine_pose, keyframe_coarse, keyframe_fill)
+    run_localize(bundle, drive, out, use_filter, gated, vote_k, gnss, options)
 
 
 @app.command("serve")

@@ -24,7 +24,7 @@ from sbev.evaluation.suite import DriveSpec, Suite
 from sbev.filter import FilterConfig
 from sbev.geometry import se2_relative
 from sbev.io import atomic_write_json
-from sbev.localizer import Localizer
+from sbev.localizer import Localizer, LocalizerOptions
 from sbev.provenance import software
 from sbev.sim.scene import SimConfig
 from sbev.topo import TopoConfig, TopoMap
@@ -281,9 +281,8 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     t = time.perf_counter()
     results: dict = {"tests": {}, "fine_pose": {}, "ablations": {}, "baselines": {}, "retrieval": {}, "oracle": {}}
     runs: dict[str, TestRun] = {}
-    loc = Localizer(
-        base, k=max(5, suite.track.vote_k), keyframe_coarse=suite.keyframe_coarse, keyframe_fill=suite.keyframe_fill
-    )
+    options = LocalizerOptions(keyframe_coarse=suite.keyframe_coarse, keyframe_fill=suite.keyframe_fill)
+    loc = Localizer(base, k=max(5, suite.track.vote_k), options=options)
     mapf = _map_frames(cache, base, map_paths, split, progress) if set(suite.baselines) - {"gnss"} else None
     for test in tests:
         _log(progress, f"test {test.name}: {len(test.scored)} frames")
@@ -300,7 +299,9 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
         ).items():
             results["baselines"].setdefault(name, {})[test.name] = metrics
     if loc.fine_pose != "regressor":  # the paper's fine pose on the same map, as its own row
-        reg_loc = Localizer(base, k=max(5, suite.track.vote_k), fine_pose="regressor")
+        reg_loc = Localizer(
+            base, k=max(5, suite.track.vote_k), options=options.model_copy(update={"fine_pose": "regressor"})
+        )
         results["fine_pose"]["regressor"] = {}
         for test in tests:
             _log(progress, f"fine pose regressor: test {test.name}")
@@ -312,12 +313,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
         if name == "base":
             continue
         bundle = load_bundle(path)
-        vloc = Localizer(
-            bundle,
-            k=max(5, suite.track.vote_k),
-            keyframe_coarse=suite.keyframe_coarse,
-            keyframe_fill=suite.keyframe_fill,
-        )
+        vloc = Localizer(bundle, k=max(5, suite.track.vote_k), options=options)
         section = results["oracle"] if oracle else results["ablations"]
         section[name.removeprefix("oracle:")] = {}
         for test in tests:
