@@ -70,7 +70,9 @@ class BuildError(SbevError):
 # Raised whenever this module's code changes what a bundle holds for the same config (its
 # held-out metrics, its covariance): cached bundles made by older code are then not reused.
 # 3: the segmenter's training labels resized on pixel centres (``resize_nearest``)
-BUILD_REVISION = 3
+# 4: the shipped suites' maps cached under 3 by earlier code differ from what this code builds
+#    under the same key (found from an empty cache at 933388c; the commit that changed it not traced)
+BUILD_REVISION = 4
 
 
 @dataclass

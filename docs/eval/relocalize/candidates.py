@@ -47,11 +47,19 @@ def load_test(bundle_path: Path, drive_path: Path, cache: Path) -> tuple[Bundle,
 
 
 def relocalizing(bundle: Bundle, update: dict) -> Localizer:
-    """The map's localizer with its keyframe settings updated (``KeyframeConfig`` fields)."""
+    """The map's localizer with its keyframe settings updated (``KeyframeConfig`` fields), its
+    keyframes filled as the localizer's are (``LocalizerOptions.keyframe_fill``)."""
     loc = Localizer(bundle)
     m = bundle.manifest
     conf = m.fine_pose.keyframes.model_copy(update=update)
-    loc.refiner = KeyframeRefiner(*bundle.keyframes(), loc.spec, m.class_names, conf, m.fine_pose.search.search_deg)
+    loc.refiner = KeyframeRefiner(
+        *bundle.keyframes(),
+        loc.spec,
+        m.class_names,
+        conf,
+        m.fine_pose.search.search_deg,
+        fill=loc.options.keyframe_fill,
+    )
     return loc
 
 
