@@ -14,7 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import get_args
+from typing import Annotated, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -97,6 +97,25 @@ HEADING_UNKNOWN_RAD = 1.0
 FINE_POSES: tuple[str, ...] = get_args(FinePoseConfig.model_fields["method"].annotation)
 
 
+# The run-time choices a suite also states (sbev.evaluation.suite): one declaration, its default and
+# its description, for both
+KeyframeCoarseField = Annotated[
+    KeyframeCoarse,
+    Field(
+        default_factory=lambda: "each",
+        description="registration's near step: heading search against each keyframe, or the nearest alone",
+    ),
+]
+KeyframeFillField = Annotated[
+    KeyframeFillConfig | None,
+    Field(
+        default_factory=KeyframeFillConfig,
+        description="keyframes filled from those behind them where the map's camera rarely sees "
+        "(sbev.keyframe_fill); None (a suite's null): each keyframe as it saw",
+    ),
+]
+
+
 class LocalizerOptions(BaseModel):
     """How a map is served, beside what the map itself says: a user's run-time choices, one object
     from the CLI, a suite or the service's settings down to every ``Localizer`` (the server's and
@@ -105,14 +124,8 @@ class LocalizerOptions(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     fine_pose: str | None = Field(None, description="regressor or register; None: the map's own (its manifest)")
-    keyframe_coarse: KeyframeCoarse = Field(
-        "each", description="registration's near step: heading search against each keyframe, or the nearest alone"
-    )
-    keyframe_fill: KeyframeFillConfig | None = Field(
-        KeyframeFillConfig(),
-        description="keyframes filled from those behind them where the map's camera rarely sees "
-        "(sbev.keyframe_fill); None: each keyframe as it saw",
-    )
+    keyframe_coarse: KeyframeCoarseField
+    keyframe_fill: KeyframeFillField
 
     @classmethod
     def from_flags(
@@ -287,6 +300,13 @@ class Localizer:
                 fill=options.keyframe_fill,
             )
             self._keyframes_of_node = keyframes_by_node(self.topo, keyframes[1])
+        # how much of an S-BEV the map's camera fills (its keyframes as seen, median; NaN without
+        # keyframes): what a query's fill is compared with where sparse ones must not start a filter
+        self.map_filled_share = (
+            float(np.median(np.count_nonzero(keyframes[0], axis=(1, 2)) / max(1, keyframes[0][0].size)))
+            if keyframes is not None and len(keyframes[0])
+            else float("nan")
+        )
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = intra_op_threads
         opts.inter_op_num_threads = 1

@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sbev.filter import LocalizationFilter
 from sbev.geometry import covariance_with_sigmas
-from sbev.localizer import Localizer, Measurement, nodes_in_prior
+from sbev.localizer import Localizer, Measurement, filled_share, nodes_in_prior
 
 # how a fused measurement was made, as the filter keeps it for the one it last refused
 SOURCE_DIRECT, SOURCE_NODE, SOURCE_EXTERNAL = "direct", "node_step", "external"
@@ -108,6 +108,18 @@ class TrackConfig(BaseModel):
         "fitted on frames relocalized without a prior: on a highway whose stretches look alike, metres (11.7 m); "
         "a registration near a confident prior errs only within its window, and its spread says how much",
     )
+    # The first S-BEVs of a drive are sparse (accumulation has just begun): KITTI 00 at night
+    # filled 1.0 and 1.6 % of the raster in its first two frames (its median 10.8 %, the map's
+    # keyframes 25.7 %), both were matched 11 m ahead and 2 m aside, agreed with each other (the
+    # filter's consensus), and the filter, tight on them, gated out the right ones for 2 s
+    anchor_min_fill: float = Field(
+        0.15,
+        ge=0.0,
+        le=1.0,
+        description="until an S-BEV measurement has been fused since the filter's (re)start, an S-BEV "
+        "filling less than this share of what the map's keyframes fill (their median) is measured and "
+        "reported but not fused, nor held for a consensus (0: every S-BEV may anchor)",
+    )
     use_gnss: bool = True
     use_sbev: bool = True
 
@@ -126,6 +138,14 @@ class StepResult:
     pose_map: np.ndarray  # filtered (3,)
     covariance: np.ndarray  # (3, 3)
     timings_ms: dict[str, float]
+
+
+def too_sparse_to_anchor(localizer: Localizer, filt: LocalizationFilter, conf: TrackConfig, raster: np.ndarray) -> bool:
+    """The filter awaits its anchor (no S-BEV fused since its (re)start) and ``raster`` fills less
+    than ``anchor_min_fill`` of what the map's keyframes fill (never on a map without keyframes)."""
+    if filt.anchored or conf.anchor_min_fill <= 0 or not np.isfinite(localizer.map_filled_share):
+        return False
+    return filled_share(raster) < conf.anchor_min_fill * localizer.map_filled_share
 
 
 def allowed_nodes(localizer: Localizer, filt: LocalizationFilter, conf: TrackConfig) -> np.ndarray | None:
@@ -204,8 +224,13 @@ def track_step(
             localizer.check_raster(raster)
         if raster is None or localizer.has_content(raster):  # a blank S-BEV says nothing: odometry alone
             meas, searched = _measure_sbev(localizer, filt, conf, embedding, raster, timings)
-    if meas is not None and placed(meas):  # one placed nowhere is reported, not fused: it would start
-        # or move the filter to a place nothing was seen at
+    # one placed nowhere is reported, not fused: it would start or move the filter to a place
+    # nothing was seen at; nor is a sparse one fused before the filter is anchored
+    if (
+        meas is not None
+        and placed(meas)
+        and not (raster is not None and too_sparse_to_anchor(localizer, filt, conf, raster))
+    ):
         t = time.perf_counter()
         floor = conf.min_sigma_direct if meas.direct else conf.min_sigma
         long_sigma = None

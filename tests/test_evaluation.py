@@ -171,6 +171,25 @@ def test_shipped_suites_are_valid():
         load_suite(path)
 
 
+def test_a_suites_run_time_options_are_the_localizers(tmp_path):
+    """A suite states the fill and the near step with the fields (defaults, checks) of
+    LocalizerOptions, and its tests are served with exactly those."""
+    from sbev.keyframe_fill import KeyframeFillConfig
+    from sbev.localizer import LocalizerOptions
+
+    suite = json.loads((SUITES / "tiny.json").read_text())
+    assert load_suite(SUITES / "tiny.json").localizer_options() == LocalizerOptions()
+    path = tmp_path / "suite.json"
+    path.write_text(json.dumps({**suite, "keyframe_fill": None, "keyframe_coarse": "nearest"}))
+    assert load_suite(path).localizer_options() == LocalizerOptions(keyframe_coarse="nearest", keyframe_fill=None)
+    path.write_text(json.dumps({**suite, "keyframe_fill": {"behind_m": 3.0}}))
+    assert load_suite(path).localizer_options().keyframe_fill == KeyframeFillConfig(behind_m=3.0)
+    for bad, key in (({"keyframe_coarse": "all"}, "keyframe_coarse"), ({"keyframe_fill": {"behnd_m": 3}}, "behnd_m")):
+        path.write_text(json.dumps({**suite, **bad}))
+        with pytest.raises(ConfigError, match=key):
+            load_suite(path)
+
+
 def test_a_suites_build_overrides_merge_into_the_defaults_at_every_depth():
     from sbev.evaluation.runner import _build_conf
 

@@ -195,6 +195,7 @@ def two_node_localizer(measure: Callable[..., list]) -> SimpleNamespace:
         check_raster=lambda raster: None,
         has_content=lambda raster: True,
         measure=measure,
+        map_filled_share=0.5,
     )
 
 
@@ -224,6 +225,39 @@ def test_a_refused_node_step_leaves_the_next_frame_direct_a_refused_direct_one_d
     assert g.last_rejected_source == "direct"  # a session's next frame, on another worker, knows it too
     track_step(localizer, f, TrackConfig(direct_max_sigma_m=1.0), 0.3, 0.0, 0.0, raster=raster)
     assert not asked[-1]  # a prior wider than the limit: the node step
+
+
+def test_a_sparse_s_bev_reports_its_pose_but_does_not_anchor_the_filter():
+    """The first S-BEVs of a drive (accumulation just begun) fill little of the raster; two such
+    matched 11 m off agreed with each other and anchored the filter there (KITTI 00, night)."""
+    from sbev.localizer import Measurement
+    from sbev.tracking import TrackConfig, track_step
+
+    def measure(_emb, _k, _allowed, rasters, _prior, _cov, _sigmas, direct, _timings, _climb):
+        sparse = np.count_nonzero(rasters[0]) < rasters[0].size // 10
+        pose = np.array([11.0, 2.0, 0.0]) if sparse else np.zeros(3)  # the sparse ones matched off
+        return [Measurement(0, pose, pose, 1.0, (), 1.0, False)]
+
+    localizer = two_node_localizer(measure)  # the map's keyframes fill half the raster
+    few, full = np.zeros((10, 10), np.uint8), np.ones((10, 10), np.uint8)
+    few[0, :3] = 1  # 3 % of the raster: 6 % of the map's fill, under its 15 %
+
+    def run(frames: list[np.ndarray], conf: TrackConfig) -> LocalizationFilter:
+        f = LocalizationFilter()
+        f.initialise(np.zeros(3), 10.0, 0.5)  # a GNSS start: wide
+        for k, raster in enumerate(frames):
+            r = track_step(localizer, f, conf, 0.1 * k, 0.0, 0.0, raster=raster)
+            assert r.measurement is not None  # reported either way
+        return f
+
+    f = run([few, few], TrackConfig())
+    assert not f.anchored and f.held is None and f.unfused_in_row == 0 and np.allclose(f.x[:2], 0.0)
+    f = run([few, few, full, full], TrackConfig())  # the full ones anchor it, where they say
+    assert f.anchored and np.hypot(*f.x[:2]) < 0.1
+    assert run([few, few], TrackConfig(anchor_min_fill=0.0)).anchored  # off: the two sparse ones anchor it ...
+    assert np.hypot(*run([few, few], TrackConfig(anchor_min_fill=0.0)).x[:2]) > 5.0  # ... metres off
+    f = run([full, full, few], TrackConfig())
+    assert f.anchored and f.updates == 1 and f.rejected_in_row == 1  # once anchored, a sparse one meets the gate
 
 
 def test_a_confident_filter_climbs_from_its_prediction_a_looser_one_searches_around_it():

@@ -24,7 +24,7 @@ from sbev.evaluation.suite import DriveSpec, Suite
 from sbev.filter import FilterConfig
 from sbev.geometry import se2_relative
 from sbev.io import atomic_write_json
-from sbev.localizer import Localizer, LocalizerOptions
+from sbev.localizer import Localizer
 from sbev.provenance import software
 from sbev.sim.scene import SimConfig
 from sbev.topo import TopoConfig, TopoMap
@@ -281,7 +281,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     t = time.perf_counter()
     results: dict = {"tests": {}, "fine_pose": {}, "ablations": {}, "baselines": {}, "retrieval": {}, "oracle": {}}
     runs: dict[str, TestRun] = {}
-    options = LocalizerOptions(keyframe_coarse=suite.keyframe_coarse, keyframe_fill=suite.keyframe_fill)
+    options = suite.localizer_options()
     loc = Localizer(base, k=max(5, suite.track.vote_k), options=options)
     mapf = _map_frames(cache, base, map_paths, split, progress) if set(suite.baselines) - {"gnss"} else None
     for test in tests:

@@ -13,8 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from sbev.errors import ConfigError, validation_message
 from sbev.io import read_json_object
-from sbev.keyframe_fill import KeyframeFillConfig
-from sbev.register import KeyframeCoarse
+from sbev.localizer import KeyframeCoarseField, KeyframeFillField, LocalizerOptions
 from sbev.tracking import TrackConfig
 
 BASELINES = ("gnss", "sbev-pixels", "rgb-global", "orb")
@@ -103,19 +102,17 @@ class Suite(_Strict):
         [], description="also run with ground-truth labels and/or depth, as separate rows"
     )
     track: TrackConfig = TrackConfig()
-    keyframe_coarse: KeyframeCoarse = Field(
-        "each", description="registration's near step: heading search against each keyframe or the nearest alone"
-    )
-    keyframe_fill: KeyframeFillConfig | None = Field(
-        KeyframeFillConfig(),
-        description="registration's keyframes filled from those behind them outside the map's footprint "
-        "(sbev.keyframe_fill); null: each keyframe as it saw",
-    )
+    keyframe_coarse: KeyframeCoarseField
+    keyframe_fill: KeyframeFillField
     retrieval_rows: bool = Field(True, description="measure nn, vote, gated and gated+vote as separate rows")
     baselines: list[Literal["gnss", "sbev-pixels", "rgb-global", "orb"]] = list(BASELINES)
     orb_every: int = Field(5, ge=1, description="the ORB baseline runs on every n-th test frame (it is slow)")
     orb_frames_per_node: int = Field(5, ge=1, description="mapping frames per node ORB matches against")
     fps: float = Field(10.0, gt=0.0, le=100.0)
+
+    def localizer_options(self) -> LocalizerOptions:
+        """How the suite's tests serve the map (the run-time options it states)."""
+        return LocalizerOptions(keyframe_coarse=self.keyframe_coarse, keyframe_fill=self.keyframe_fill)
 
     @model_validator(mode="after")
     def _check(self) -> Suite:
