@@ -233,8 +233,9 @@ def fine_by_keyframes(
     return rel
 
 
-# The least share of an S-BEV's cells a measurement needs filled. The suites' S-BEVs fill 3.9 % or
-# more in every weather (fog's and night's sparsest frames); a blank one (a covered or black camera)
+# The least share of an S-BEV's cells a measurement needs filled. Both shipped suites' S-BEVs fill 3.2 % or
+# more in every weather once five frames are accumulated (KITTI 00 night's first frame, one frame
+# alone, 1.0 %: tracking's anchor_min_fill keeps such from starting a filter); a blank one (a covered or black camera)
 # was matched all the same, registered against nothing (score 0), and a session sent nothing but
 # blank ones had its filter started from them.
 MIN_FILLED_SHARE = 0.01
