@@ -301,13 +301,16 @@ class Localizer:
                 fill=options.keyframe_fill,
             )
             self._keyframes_of_node = keyframes_by_node(self.topo, keyframes[1])
-        # how much of an S-BEV the map's camera fills (its keyframes as seen, median; NaN without
-        # keyframes): what a query's fill is compared with where sparse ones must not start a filter
+        # how much of an S-BEV the map's camera fills (its keyframes as seen, median; NaN on a map
+        # without them): what a query's fill is compared with where sparse ones must not start a
+        # filter. Read for the regressor too, which keeps no keyframes.
+        seen = keyframes if keyframes is not None else bundle.keyframes()
         self.map_filled_share = (
-            float(np.median(np.count_nonzero(keyframes[0], axis=(1, 2)) / max(1, keyframes[0][0].size)))
-            if keyframes is not None and len(keyframes[0])
+            float(np.median(np.count_nonzero(seen[0], axis=(1, 2)) / max(1, seen[0][0].size)))
+            if seen is not None and len(seen[0])
             else float("nan")
         )
+        del seen
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = intra_op_threads
         opts.inter_op_num_threads = 1

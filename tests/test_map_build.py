@@ -90,6 +90,8 @@ def test_tiny_bundle_localizes_held_out_frames(drive, bundle_path):
             assert all(x.score is not None for x in meas)
             assert mae_x < m.metrics["mae_x_m"]  # registration refines the regressor's guess
         assert all(np.isfinite(x.distance) for x in meas)  # JSON answers carry it: never NaN
+        # what tracking compares a sparse S-BEV with, whichever the fine pose
+        assert loc.map_filled_share == pytest.approx(np.median((kf_rasters > 0).mean(axis=(1, 2))))
     # a confident prior (what a tracking filter gives): straight to the keyframes near it, no node step
     loc = Localizer(bundle)
     prior = d.poses_map[test] + np.array([0.4, -0.3, np.deg2rad(0.5)])
