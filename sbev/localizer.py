@@ -306,11 +306,8 @@ class Localizer:
         # filter. Read for the regressor too, which keeps no keyframes.
         seen = keyframes if keyframes is not None else bundle.keyframes()
         self.map_filled_share = (
-            float(np.median(np.count_nonzero(seen[0], axis=(1, 2)) / max(1, seen[0][0].size)))
-            if seen is not None and len(seen[0])
-            else float("nan")
+            float(np.median([filled_share(r) for r in seen[0]])) if seen is not None and len(seen[0]) else float("nan")
         )
-        del seen
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = intra_op_threads
         opts.inter_op_num_threads = 1
