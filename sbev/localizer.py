@@ -98,12 +98,15 @@ FINE_POSES: tuple[str, ...] = get_args(FinePoseConfig.model_fields["method"].ann
 
 
 # The run-time choices a suite also states (sbev.evaluation.suite): one declaration, its default and
-# its description, for both
+# its description, for both. Pydantic takes no plain default inside Annotated, and a default_factory
+# leaves the JSON schema without one: each also writes its default into the schema.
+DEFAULT_KEYFRAME_COARSE: KeyframeCoarse = "each"
 KeyframeCoarseField = Annotated[
     KeyframeCoarse,
     Field(
-        default_factory=lambda: "each",
+        default_factory=lambda: DEFAULT_KEYFRAME_COARSE,
         description="registration's near step: heading search against each keyframe, or the nearest alone",
+        json_schema_extra={"default": DEFAULT_KEYFRAME_COARSE},
     ),
 ]
 KeyframeFillField = Annotated[
@@ -112,6 +115,7 @@ KeyframeFillField = Annotated[
         default_factory=KeyframeFillConfig,
         description="keyframes filled from those behind them where the map's camera rarely sees "
         "(sbev.keyframe_fill); None (a suite's null): each keyframe as it saw",
+        json_schema_extra=lambda schema: schema.update(default=KeyframeFillConfig().model_dump()),
     ),
 ]
 

@@ -188,6 +188,14 @@ def test_a_suites_run_time_options_are_the_localizers(tmp_path):
         path.write_text(json.dumps({**suite, **bad}))
         with pytest.raises(ConfigError, match=key):
             load_suite(path)
+    # their JSON schema says the defaults a suite that leaves them out gets
+    from sbev.evaluation.suite import Suite
+
+    defaults = LocalizerOptions()
+    for model in (Suite, LocalizerOptions):
+        schema = model.model_json_schema()["properties"]
+        assert schema["keyframe_coarse"]["default"] == defaults.keyframe_coarse
+        assert schema["keyframe_fill"]["default"] == defaults.keyframe_fill.model_dump()
 
 
 def test_a_suites_build_overrides_merge_into_the_defaults_at_every_depth():
