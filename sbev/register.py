@@ -142,6 +142,33 @@ class KeyframeConfig(BaseModel):
         description="relocalizing, the keyframe taken is that of the best agreement plus this many times the "
         "agreement of search.along_classes alone at its pose (0: all classes alike)",
     )
+    # The highway repeats every 12 m (its dashes, the guardrail's posts every 4 m): of a node's
+    # keyframes several stretches agree within a few percent, and how much road each filled, not
+    # where the vehicle stands, ranks them. What does not repeat (a bush, a tree, a pole, a sign)
+    # says which; few cells, so it breaks near-ties instead of adding to the total (replays of the
+    # shipped suites' maps, Table II x MAE: the README's "Landmarks break relocalization's ties")
+    relocalize_landmark_tie: float = Field(
+        0.05,
+        ge=0.0,
+        lt=1.0,
+        description="relocalizing, of the keyframes whose total (agreement plus relocalize_along_weight's) is "
+        "within this share of the best's, the one on whose landmark_classes the query agrees most is taken "
+        "(a tie by the total; 0: off, the best total)",
+    )
+    # Stretches that repeat lie metres apart and face alike. On KITTI 00 near-ties are mostly
+    # neighbouring keyframes, which the near step (all classes) settles; and at one sunset corner
+    # the landmarks took a keyframe 6 m off facing 25 deg away (its Table II heading MAE 0.47 ->
+    # 0.55 deg for that one frame of 319)
+    relocalize_landmark_min_m: float = Field(
+        4.0,
+        ge=0.0,
+        description="the landmarks' keyframe replaces the best total's only this far from it or farther",
+    )
+    relocalize_landmark_max_turn_deg: float = Field(3.0, ge=0.0, description="... and only facing within this of it")
+    landmark_classes: tuple[str, ...] = Field(
+        ("vegetation", "tree", "pole", "traffic_sign", "traffic_light"),
+        description="what stands in one place along the road (relocalize_landmark_tie): no lane markings, which repeat",
+    )
     # the other lane's vehicle stands a lane (3.5 m) aside of every keyframe: within 1 m across it
     # was registered a metre short (KITTI 00 on one map, other lane Table II y MAE 0.52 -> 0.14 m, the
     # README); 3.5 m keeps the near step's DFT size on 0.2 m cells (the coarse pass's pad)
@@ -508,13 +535,10 @@ class Registrar:
             raise BevError(f"S-BEV size {spec.size_px} is not divisible by coarse_factor {conf.coarse_factor}")
         self.spec, self.conf = spec, conf
         self._lut = class_groups(class_names)
-        unknown = sorted(set(conf.along_classes) - set(class_names))
-        if unknown:
-            raise BevError(f"along_classes {', '.join(unknown)} are not classes of this map")
-        along = np.isin(np.asarray(class_names), conf.along_classes)
+        self._class_names = tuple(class_names)
         # class id -> _bits of its group (of its group among along_classes)
         self._bits_lut = _BITS[self._lut]
-        self._along_bits = _BITS[np.where(along, self._lut, 0)] if conf.along_classes else None
+        self._along_bits = self.bits_of(conf.along_classes, "along_classes") if conf.along_classes else None
         self._n_groups = int(self._lut.max())
         self._references = references
         # spectra per reference; bounded where references are many (keyframes), least recent out
@@ -786,8 +810,19 @@ class Registrar:
         whole cells); 0 without ``along_classes``."""
         if self._along_bits is None:
             return 0.0
-        reference = self._along_bits[self._references[node]]
-        return self._agreement_at(self._along_bits[query], reference, pose_rel, self.conf.mismatch_weight)
+        return self.agreement_of(self._along_bits, query, node, pose_rel)
+
+    def bits_of(self, classes: tuple[str, ...], what: str = "classes") -> np.ndarray:
+        """Class id -> ``_bits`` of its group, for ``classes`` alone (the others: none), for
+        ``agreement_of``; ``what`` names them in the error where one is not the map's."""
+        unknown = sorted(set(classes) - set(self._class_names))
+        if unknown:
+            raise BevError(f"{what} {', '.join(unknown)} are not classes of this map")
+        return _BITS[np.where(np.isin(np.asarray(self._class_names), classes), self._lut, 0)]
+
+    def agreement_of(self, bits: np.ndarray, query: np.ndarray, node: int, pose_rel: np.ndarray) -> float:
+        """As ``along_agreement``, of the classes a ``bits_of`` table keeps."""
+        return self._agreement_at(bits[query], bits[self._references[node]], pose_rel, self.conf.mismatch_weight)
 
     def disagreement(self, query: np.ndarray, node: int, pose_rel: np.ndarray) -> float:
         """Share of the cells that ``query`` at ``pose_rel`` (as ``along_agreement``) and ``node``'s
@@ -854,6 +889,9 @@ class KeyframeRefiner:
         self._prior_cap = (prior_x, *self._near_window[1:])  # a prior's window may reach this far
         self._relocalize_window = (near_x, search.search_y_m, float(np.deg2rad(relocalize_deg)))
         self._registrar = Registrar(rasters, spec, class_names, search, cache_size=conf.cache_size)
+        self._landmark_bits = (
+            self._registrar.bits_of(conf.landmark_classes, "landmark_classes") if conf.relocalize_landmark_tie else None
+        )
         # the second relocalization's (relocalize_disagreement); None where it would be the same
         robust = search.model_copy(update={"mismatch_weight": conf.relocalize_mismatch_weight})
         self._robust = (
@@ -960,9 +998,14 @@ class KeyframeRefiner:
         windows = [self._relocalize_window] * len(ids)
         found = registrar.register_close(raster, ids, np.zeros((len(ids), 3)), windows, self.conf.relocalize_share)
         w = self.conf.relocalize_along_weight
-        if w > 0 and len(found) > 1:
-            totals = [r.score + w * registrar.along_agreement(raster, int(ids[j]), r.pose_rel) for j, r in found]
-            found = [found[int(np.argmax(totals))]]
+        if len(found) > 1 and (w > 0 or self._landmark_bits is not None):
+            totals = np.array(
+                [
+                    r.score + (w * registrar.along_agreement(raster, int(ids[j]), r.pose_rel) if w > 0 else 0.0)
+                    for j, r in found
+                ]
+            )
+            found = [found[self._pick(raster, ids, found, totals, registrar)]]
         j, r = found[0]
         pose, score = se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
         # the keyframe that agreed best may stand metres from the vehicle, and alone: the near step
@@ -971,6 +1014,30 @@ class KeyframeRefiner:
         if np.isfinite(near.scores[0]):
             pose, score = near.poses_map[0], float(near.scores[0])
         return pose, score
+
+    def _pick(self, raster: np.ndarray, ids: np.ndarray, found: list, totals: np.ndarray, registrar: Registrar) -> int:
+        """Of ``found`` (keyframe index, registration), the best total, or, with
+        ``relocalize_landmark_tie``, of those within that share of it the one whose landmarks
+        agree most (a tie by the total), where its keyframe stands ``relocalize_landmark_min_m`` or
+        more from the best total's and faces within ``relocalize_landmark_max_turn_deg`` of it."""
+        best = int(np.argmax(totals))
+        tie = self.conf.relocalize_landmark_tie
+        if self._landmark_bits is None or totals[best] <= 0:
+            return best
+        near = np.nonzero(totals >= (1.0 - tie) * totals[best])[0]
+        if len(near) < 2:
+            return best
+        marks = [
+            registrar.agreement_of(self._landmark_bits, raster, int(ids[found[i][0]]), found[i][1].pose_rel)
+            for i in near
+        ]
+        pick = int(max(zip(marks, totals[near], near, strict=True))[2])
+        a, b = self.poses_map[ids[found[pick][0]]], self.poses_map[ids[found[best][0]]]
+        alias = (
+            np.hypot(*(a[:2] - b[:2])) >= self.conf.relocalize_landmark_min_m
+            and abs(np.rad2deg(angle_diff(a[2], b[2]))) <= self.conf.relocalize_landmark_max_turn_deg
+        )
+        return pick if alias else best
 
     def disagreement(self, raster: np.ndarray, pose_map: np.ndarray) -> float:
         """``Registrar.disagreement`` of ``raster`` at ``pose_map`` with the keyframe nearest it (0

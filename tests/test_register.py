@@ -491,7 +491,8 @@ def test_relocalization_weighs_the_classes_that_say_where_along_the_road_one_sta
     rasters = np.stack([beside, elsewhere])
 
     def relocalized(weight: float) -> np.ndarray:
-        conf = KeyframeConfig(relocalize_along_weight=weight, max_distance_m=3.0)
+        # the along weight alone: landmarks (the posts) would break this tie too
+        conf = KeyframeConfig(relocalize_along_weight=weight, relocalize_landmark_tie=0.0, max_distance_m=3.0)
         return KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0).relocalize(
             query, np.arange(2)
         )[0]
@@ -502,6 +503,57 @@ def test_relocalization_weighs_the_classes_that_say_where_along_the_road_one_sta
     refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig())
     along = [refiner._registrar.along_agreement(query, k, np.zeros(3)) for k in range(2)]
     assert along == [36.0, 0.0]  # the posts: 9 of them agree, 2 x 2 cells each; elsewhere none meet
+
+
+def test_a_landmark_breaks_a_near_tie_between_stretches_that_repeat():
+    # two keyframes 12 m apart on a road that repeats (dashes, posts): the one the query was seen
+    # from saw the bush the query sees; the other, 12 m on, filled a patch of terrain the query
+    # filled too and that one missed, and wins the total by a fraction of a percent. Within
+    # relocalize_landmark_tie of the best, the bush decides; beyond it, the total stands
+    ids = {n: i for i, n in enumerate(NAMES)}
+    base = highway(0)
+    base[:24] = 0  # far off: neither keyframe saw it
+    bush = np.zeros_like(base, bool)
+    bush[60:64, 20:24] = True
+
+    def patch(cols: int) -> np.ndarray:
+        m = np.zeros_like(base, bool)
+        m[14:24, :cols] = True
+        return m
+
+    def scene(with_bush: bool, patch_cells: np.ndarray | None) -> np.ndarray:
+        a = base.copy()
+        if with_bush:
+            a[bush] = ids["vegetation"]
+        if patch_cells is not None:
+            a[patch_cells] = ids["terrain"]
+        return a
+
+    poses_map = np.array([[10.0, 3.0, 0.2], [10.0 + 12.0 * np.cos(0.2), 3.0 + 12.0 * np.sin(0.2), 0.2]])
+
+    def relocalized(tie: float, patch_cols: int, min_m: float = 4.0) -> np.ndarray:
+        query = scene(True, patch(patch_cols))
+        rasters = np.stack([scene(True, None), scene(False, patch(patch_cols))])
+        conf = KeyframeConfig(relocalize_landmark_tie=tie, relocalize_landmark_min_m=min_m, max_distance_m=3.0)
+        return KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0).relocalize(
+            query, np.arange(2)
+        )[0]
+
+    def at(pose: np.ndarray) -> int:
+        return int(np.argmin(np.hypot(*(poses_map[:, :2] - pose[:2]).T)))
+
+    assert at(relocalized(0.0, 4)) == 1  # off: the best total, 12 m off
+    assert at(relocalized(0.05, 4)) == 0  # 40 cells of terrain against 16 of bush: the bush breaks the tie
+    assert at(relocalized(0.05, 128)) == 1  # 1280 cells, a tenth of the total: no longer a tie
+    assert at(relocalized(0.05, 4, min_m=13.0)) == 1  # 12 m apart: neighbours, which the total settles
+    with pytest.raises(BevError, match="landmark_classes.*kerbstone"):
+        KeyframeRefiner(
+            base[None],
+            poses_map[:1],
+            SPEC,
+            NAMES,
+            KeyframeConfig(relocalize_landmark_tie=0.05, landmark_classes=("kerbstone",)),
+        )
 
 
 def test_relocalization_reaches_a_vehicle_a_lane_aside_of_the_keyframes():

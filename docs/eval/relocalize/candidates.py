@@ -4,6 +4,7 @@ relocalization figures; not part of the package).
     python docs/eval/relocalize/candidates.py collect BUNDLE DRIVE EVERY OUT.npy [--relocalize-y M] [--cache DIR]
     python docs/eval/relocalize/candidates.py select BUNDLE OUT.npy [OUT.npy ...]
     python docs/eval/relocalize/candidates.py window BUNDLE DRIVE EVERY Y [Y ...] [--cache DIR]
+    python docs/eval/relocalize/candidates.py tie BUNDLE DRIVE EVERY SHARE [SHARE ...] [--cache DIR]
     python docs/eval/relocalize/candidates.py shares BUNDLE DRIVE EVERY [--cache DIR]
 
 ``collect`` registers every ``EVERY``-th frame of a drive against each keyframe of its true node,
@@ -14,8 +15,10 @@ the best, the best of agreement + WEIGHT x along agreement", over a grid. The sh
 the refined agreements only (``relocalize`` applies it to the coarse ones first). ``window``
 prints Table II on every ``EVERY``-th frame as ``sbev eval`` computes it, for each ``relocalize_y_m``
 ``Y`` (the map's other keyframe settings, share 0.7 and weight 2, no second relocalization).
-``shares`` relocalizes every ``EVERY``-th frame once (no second pass) and prints how much its pose
-disagrees with its nearest keyframe (``KeyframeRefiner.disagreement``), and Table II by that share.
+``tie`` prints Table II on every ``EVERY``-th frame as ``sbev eval`` computes it for each
+``relocalize_landmark_tie`` ``SHARE`` (the map's other settings). ``shares`` relocalizes every
+``EVERY``-th frame once (no second pass) and prints how much its pose disagrees with its nearest
+keyframe (``KeyframeRefiner.disagreement``), and Table II by that share.
 """
 
 from __future__ import annotations
@@ -129,6 +132,20 @@ def window(args: argparse.Namespace) -> None:
         )
 
 
+def tie(args: argparse.Namespace) -> None:
+    bundle, drive, rasters, true_node = load_test(args.bundle, args.drive, args.cache)
+    at = np.arange(0, len(drive), args.every)
+    truth_rel = se2_relative(bundle.nodes_map[true_node[at]], drive.poses_map[at])
+    for share in args.share:
+        loc = relocalizing(bundle, {"relocalize_landmark_tie": share})
+        e = fine_errors(loc.fine_given_node(true_node[at], loc.encode(rasters[at]), rasters[at]), truth_rel)
+        print(
+            f"{args.drive.name} relocalize_landmark_tie {share:g}: x {e['mae_x_m']:.3f} y {e['mae_y_m']:.3f} "
+            f"theta {e['mae_theta_deg']:.3f}",
+            flush=True,
+        )
+
+
 def shares(args: argparse.Namespace) -> None:
     bundle, drive, rasters, true_node = load_test(args.bundle, args.drive, args.cache)
     loc = relocalizing(bundle, {"relocalize_disagreement": 1.0})  # the first relocalization alone
@@ -152,32 +169,30 @@ def shares(args: argparse.Namespace) -> None:
             print(f"  {lo:.2f}-{hi:.2f}: {int(k.sum())} frames, Table II x {x:.3f} y {y:.3f} theta {t:.3f}")
 
 
+def _on_a_drive(sub, name: str) -> argparse.ArgumentParser:
+    """A subcommand on every EVERY-th frame of a drive, with the eval's cache."""
+    p = sub.add_parser(name)
+    p.add_argument("bundle", type=Path)
+    p.add_argument("drive", type=Path)
+    p.add_argument("every", type=int)
+    p.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
+    return p
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("collect")
-    c.add_argument("bundle", type=Path)
-    c.add_argument("drive", type=Path)
-    c.add_argument("every", type=int)
+    c = _on_a_drive(sub, "collect")
     c.add_argument("out", type=Path)
     c.add_argument("--relocalize-y", type=float, default=None, help="relocalize_y_m instead of the map's")
-    c.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
     s = sub.add_parser("select")
     s.add_argument("bundle", type=Path)
     s.add_argument("files", type=Path, nargs="+")
-    w = sub.add_parser("window")
-    w.add_argument("bundle", type=Path)
-    w.add_argument("drive", type=Path)
-    w.add_argument("every", type=int)
-    w.add_argument("y", type=float, nargs="+")
-    w.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
-    d = sub.add_parser("shares")
-    d.add_argument("bundle", type=Path)
-    d.add_argument("drive", type=Path)
-    d.add_argument("every", type=int)
-    d.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "sbev")
+    _on_a_drive(sub, "window").add_argument("y", type=float, nargs="+")
+    _on_a_drive(sub, "tie").add_argument("share", type=float, nargs="+")
+    _on_a_drive(sub, "shares")
     args = ap.parse_args()
-    {"collect": collect, "select": select, "window": window, "shares": shares}[args.cmd](args)
+    {"collect": collect, "select": select, "window": window, "tie": tie, "shares": shares}[args.cmd](args)
 
 
 if __name__ == "__main__":
