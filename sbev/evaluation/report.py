@@ -134,7 +134,16 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                 f"{kf.relocalize_share:g} of the best coarse agreement the best "
                 "refined agreement plus "
                 f"{kf.relocalize_along_weight:g} times that of the classes that "
-                "say where along the road one stands taken, then the near step from its pose (all of it again with "
+                "say where along the road one stands taken"
+                + (
+                    f" (of those within {kf.relocalize_landmark_tie:g} of that total, "
+                    f"{kf.relocalize_landmark_min_m:g} m or more from it and facing within "
+                    f"{kf.relocalize_landmark_max_turn_deg:g}°, the one whose {', '.join(kf.landmark_classes)} "
+                    "agree most)"
+                    if kf.relocalize_landmark_tie > 0
+                    else ""
+                )
+                + ", then the near step from its pose (all of it again with "
                 f"mismatch weight {kf.relocalize_mismatch_weight:g} where that pose "
                 "disagrees with its nearest keyframe on more than "
                 f"{kf.relocalize_disagreement:g} of the cells both fill)"

@@ -5,6 +5,7 @@ relocalization figures; not part of the package).
     python docs/eval/relocalize/candidates.py select BUNDLE OUT.npy [OUT.npy ...]
     python docs/eval/relocalize/candidates.py window BUNDLE DRIVE EVERY Y [Y ...] [--cache DIR]
     python docs/eval/relocalize/candidates.py tie BUNDLE DRIVE EVERY SHARE [SHARE ...] [--cache DIR]
+        [--oracle labels depth]
     python docs/eval/relocalize/candidates.py shares BUNDLE DRIVE EVERY [--cache DIR]
 
 ``collect`` registers every ``EVERY``-th frame of a drive against each keyframe of its true node,
@@ -40,11 +41,14 @@ from sbev.topo import TopoConfig, TopoMap
 GRID = [(0.9, 0.0), (0.9, 1.0), (0.9, 2.0), (0.8, 2.0), (0.7, 2.0), (0.7, 3.0), (0.6, 2.0)]
 
 
-def load_test(bundle_path: Path, drive_path: Path, cache: Path) -> tuple[Bundle, Drive, np.ndarray, np.ndarray]:
-    """The map, the drive, its S-BEVs (the eval's cache) and each frame's true node."""
+def load_test(
+    bundle_path: Path, drive_path: Path, cache: Path, oracle: tuple[str, ...] = ()
+) -> tuple[Bundle, Drive, np.ndarray, np.ndarray]:
+    """The map, the drive, its S-BEVs (the eval's cache; ground truth where ``oracle`` says) and
+    each frame's true node."""
     bundle = load_bundle(bundle_path)
     drive = open_drive(drive_path)
-    rasters, _ = bundle_sbevs(cache, drive_path, bundle, (), "ins", False, side="query")
+    rasters, _ = bundle_sbevs(cache, drive_path, bundle, tuple(sorted(oracle)), "ins", False, side="query")
     true_node = TopoMap(bundle.nodes_map, TopoConfig(**bundle.manifest.topo)).assign(drive.poses_map).node
     return bundle, drive, rasters, true_node
 
@@ -133,7 +137,7 @@ def window(args: argparse.Namespace) -> None:
 
 
 def tie(args: argparse.Namespace) -> None:
-    bundle, drive, rasters, true_node = load_test(args.bundle, args.drive, args.cache)
+    bundle, drive, rasters, true_node = load_test(args.bundle, args.drive, args.cache, tuple(args.oracle))
     at = np.arange(0, len(drive), args.every)
     truth_rel = se2_relative(bundle.nodes_map[true_node[at]], drive.poses_map[at])
     for share in args.share:
@@ -189,7 +193,15 @@ def main() -> None:
     s.add_argument("bundle", type=Path)
     s.add_argument("files", type=Path, nargs="+")
     _on_a_drive(sub, "window").add_argument("y", type=float, nargs="+")
-    _on_a_drive(sub, "tie").add_argument("share", type=float, nargs="+")
+    t = _on_a_drive(sub, "tie")
+    t.add_argument("share", type=float, nargs="+")
+    t.add_argument(
+        "--oracle",
+        nargs="*",
+        choices=["labels", "depth"],
+        default=[],
+        help="ground truth instead of the camera pipeline (a map built so)",
+    )
     _on_a_drive(sub, "shares")
     args = ap.parse_args()
     {"collect": collect, "select": select, "window": window, "tie": tie, "shares": shares}[args.cmd](args)
