@@ -1019,7 +1019,9 @@ class KeyframeRefiner:
         """Of ``found`` (keyframe index, registration), the best total, or, with
         ``relocalize_landmark_tie``, of those within that share of it the one whose landmarks
         agree most (a tie by the total), where its keyframe stands ``relocalize_landmark_min_m`` or
-        more from the best total's and faces within ``relocalize_landmark_max_turn_deg`` of it."""
+        more from the best total's and faces within ``relocalize_landmark_max_turn_deg`` of it: on
+        another stretch. Landmarks that point to a neighbour of the best point to its own stretch,
+        and the best stands."""
         best = int(np.argmax(totals))
         tie = self.conf.relocalize_landmark_tie
         if self._landmark_bits is None or totals[best] <= 0:
