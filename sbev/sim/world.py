@@ -373,6 +373,17 @@ def _snow_mounds(p: _Placer, rng: np.random.Generator, c: WorldConfig, s0: float
             )
 
 
+def block_spans(length_m: float, config: WorldConfig, seed: int) -> list[tuple[float, float]]:
+    """(start, end) arc lengths of a seed's blocks along a route ``length_m`` long."""
+    rng = np.random.default_rng([seed, 1])
+    spans, s0 = [], 0.0
+    while s0 < length_m:
+        s1 = min(s0 + float(rng.uniform(config.block_min_m, config.block_max_m)), length_m)
+        spans.append((s0, s1))
+        s0 = s1
+    return spans
+
+
 def build_world(
     centreline: Centreline,
     config: WorldConfig,
@@ -392,20 +403,14 @@ def build_world(
         wanted = dist <= near_radius_m
     solids = Solids()
     placer = _Placer(centreline, solids)
-    block_rng = np.random.default_rng([seed, 1])
-    s0 = 0.0
-    block = 0
-    while s0 < centreline.length_m:
-        s1 = min(s0 + float(block_rng.uniform(config.block_min_m, config.block_max_m)), centreline.length_m)
+    for block, (s0, s1) in enumerate(block_spans(centreline.length_m, config, seed)):
         if wanted is not None and not wanted[(centreline.s_m >= s0) & (centreline.s_m <= s1)].any():
-            s0, block = s1, block + 1
             continue
         for side_index, side in enumerate((1.0, -1.0)):
             rng = np.random.default_rng([seed, 2, block, side_index])
             (_urban_block if config.kind == "urban" else _highway_block)(placer, rng, config, s0, s1, side)
             if snow:
                 _snow_mounds(placer, np.random.default_rng([seed, 3, block, side_index]), config, s0, s1, side)
-        s0, block = s1, block + 1
     default_material, default_cls = (mat("snow"), wid("Snow")) if snow else (mat("dry_grass"), wid("Terrain"))
     return World(
         config, seed, centreline, tuple(_strips(config, snow)), solids.freeze(), snow, default_material, default_cls

@@ -35,6 +35,7 @@ from sbev.localizer import Localizer
 from sbev.sim.centreline import Centreline
 from sbev.sim.classes import wid
 from sbev.sim.scene import Scene, SimConfig
+from sbev.sim.world import block_spans
 from sbev.topo import TopoConfig, TopoMap
 
 LANDMARKS = ("Tree", "Vegetation", "Pole", "TrafficSign")
@@ -53,12 +54,7 @@ class View:
         self.marks_xy = np.array(
             [v.mean(axis=0) for v, hi, lo in zip(sol.verts, sol.cls_hi, sol.cls_lo, strict=True) if {hi, lo} & marks]
         ).reshape(-1, 2)
-        rng = np.random.default_rng([w.seed, 1])  # the block lengths, drawn as sbev.sim.world.build_world draws them
-        bounds, s = [], 0.0
-        while s < w.centreline.length_m:
-            s += float(rng.uniform(w.config.block_min_m, w.config.block_max_m))
-            bounds.append(s)
-        self.bounds_s = np.array(bounds[:-1])
+        self.bounds_s = np.array([s1 for _, s1 in block_spans(w.centreline.length_m, w.config, w.seed)][:-1])
         self.c: Centreline = w.centreline
         self.extent_m, self.half_fov, self.frames = extent_m, half_fov_rad, frames
         # each pose as (arc length, offset, heading off the centreline's)
