@@ -194,6 +194,17 @@ def _export(model: nn.Module, example: torch.Tensor, path: Path, in_name: str, o
     return diff
 
 
+def class_weights(labels: np.ndarray, num_classes: int, power: float, most: float) -> np.ndarray:
+    """Per-class loss weights (num_classes,) float32: (pixel share)^-power, scaled so the mean
+    pixel of ``labels`` weighs 1, then capped at ``most``; a class with no pixels weighs 0."""
+    share = np.bincount(labels.ravel(), minlength=num_classes)[:num_classes] / labels.size
+    present = share > 0
+    w = np.zeros(num_classes)
+    w[present] = share[present] ** -power
+    w /= float((w * share).sum())
+    return np.minimum(w, most).astype(np.float32)
+
+
 def _train_segmenter(
     drives, frames: Frames, conf: MapBuildConfig, staging: Path, progress: bool, extra: list[Drive] = ()
 ) -> tuple[OnnxSegmenterConfig, dict]:
@@ -213,6 +224,7 @@ def _train_segmenter(
         images.append(cv2.resize(d.left_rgb(j), (w, h), interpolation=cv2.INTER_AREA))
         labels.append(resize_nearest(d.gt_class_ids(j), w, h))
     images, labels = np.stack(images), np.stack(labels)
+    weight = class_weights(labels, NUM_CLASSES, c.class_balance, c.class_weight_max)
     net = SegNet(NUM_CLASSES, c.width, c.input_norm).to(_DEVICE)
     opt = torch.optim.Adam(net.parameters(), lr=c.lr)
     rng = np.random.default_rng([conf.seed, 21])
@@ -230,7 +242,9 @@ def _train_segmenter(
             target = labels[sel].astype(np.int64)
             if rng.random() < 0.5:
                 batch, target = batch[:, :, ::-1], target[:, :, ::-1]
-            loss = nn.functional.cross_entropy(net(tensor(batch).to(_DEVICE)), _t(target.copy()))
+            loss = nn.functional.cross_entropy(
+                net(tensor(batch).to(_DEVICE)), _t(target.copy()), weight=_t(weight), reduction="sum"
+            ) / float(target.size)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -251,6 +265,7 @@ def _train_segmenter(
         "segmenter_onnx_max_abs_diff": diff,
         "segmenter_train_frames": int(len(images)),
         "segmenter_extra_frames": len(extra_picked),
+        "segmenter_class_weights": {SBEV_CLASSES.names[k]: float(weight[k]) for k in np.nonzero(weight)[0]},
     }
 
 

@@ -66,6 +66,19 @@ class SegmenterConf(BaseModel):
         True, description="normalise each image's channels in the network: exposure and white balance"
     )
     photometric: PhotometricConf = PhotometricConf()
+    # Thin landmarks are a few pixels of each image: with every pixel weighed alike the highway's
+    # segmenter never predicted a pole, a bush or a sign (IoU 0 on every drive), so the S-BEVs
+    # had none of the landmarks that tell repeating stretches apart
+    class_balance: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="weigh each class's pixels by (its pixel share)^-class_balance in the loss "
+        "(0: every pixel alike; 0.5: inverse square root)",
+    )
+    class_weight_max: float = Field(
+        10.0, ge=1.0, description="no class weighs more than this many times the mean pixel"
+    )
 
 
 class AutoencoderConf(BaseModel):

@@ -138,6 +138,20 @@ def test_keyframes_are_kept_by_distance_and_by_turn():
     assert len(build_mod._keyframes(frames, KeyframeConfig(spacing_m=0.0))) == 0  # none asked for
 
 
+def test_the_segmenters_class_weights_lift_thin_classes_and_keep_the_mean_pixel_at_one():
+    # 10 classes' worth of ids: 0 covers 90 %, 1 9 %, 2 (a pole) 1 %, 3 none
+    labels = np.repeat(np.array([0, 1, 2], np.uint8), [900, 90, 10]).reshape(10, 100)
+    share = np.array([0.9, 0.09, 0.01, 0.0])
+    alike = build_mod.class_weights(labels, 4, 0.0, 10.0)
+    assert alike.tolist() == [1.0, 1.0, 1.0, 0.0]  # the plain loss; an absent class weighs nothing
+    w = build_mod.class_weights(labels, 4, 0.5, 10.0)
+    assert w[2] > w[1] > w[0] and w[3] == 0.0
+    assert w[2] / w[0] == pytest.approx(np.sqrt(0.9 / 0.01), rel=1e-5)  # inverse square root of the share
+    assert float((w * share).sum()) == pytest.approx(1.0, rel=1e-5)  # the mean pixel weighs 1
+    capped = build_mod.class_weights(labels, 4, 1.0, 5.0)
+    assert capped.max() == pytest.approx(5.0) and capped[0] < 1.0
+
+
 def test_build_is_deterministic(drive, bundle_path, tmp_path):
     again = tmp_path / "again"
     main(resolve("tiny"), [drive], again, progress=False)
