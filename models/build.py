@@ -225,6 +225,7 @@ def _train_segmenter(
         labels.append(resize_nearest(d.gt_class_ids(j), w, h))
     images, labels = np.stack(images), np.stack(labels)
     weight = class_weights(labels, NUM_CLASSES, c.class_balance, c.class_weight_max)
+    weight_t = _t(weight)  # once, not per batch
     net = SegNet(NUM_CLASSES, c.width, c.input_norm).to(_DEVICE)
     opt = torch.optim.Adam(net.parameters(), lr=c.lr)
     rng = np.random.default_rng([conf.seed, 21])
@@ -243,7 +244,7 @@ def _train_segmenter(
             if rng.random() < 0.5:
                 batch, target = batch[:, :, ::-1], target[:, :, ::-1]
             loss = nn.functional.cross_entropy(
-                net(tensor(batch).to(_DEVICE)), _t(target.copy()), weight=_t(weight), reduction="sum"
+                net(tensor(batch).to(_DEVICE)), _t(target.copy()), weight=weight_t, reduction="sum"
             ) / float(target.size)
             opt.zero_grad()
             loss.backward()

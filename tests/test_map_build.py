@@ -139,7 +139,7 @@ def test_keyframes_are_kept_by_distance_and_by_turn():
 
 
 def test_the_segmenters_class_weights_lift_thin_classes_and_keep_the_mean_pixel_at_one():
-    # 10 classes' worth of ids: 0 covers 90 %, 1 9 %, 2 (a pole) 1 %, 3 none
+    # four classes: 0 covers 90 % of the pixels, 1 9 %, 2 (a pole) 1 %, 3 none
     labels = np.repeat(np.array([0, 1, 2], np.uint8), [900, 90, 10]).reshape(10, 100)
     share = np.array([0.9, 0.09, 0.01, 0.0])
     alike = build_mod.class_weights(labels, 4, 0.0, 10.0)
