@@ -165,6 +165,16 @@ class KeyframeConfig(BaseModel):
         description="the landmarks' keyframe replaces the best total's only this far from it or farther",
     )
     relocalize_landmark_max_turn_deg: float = Field(3.0, ge=0.0, description="... and only facing within this of it")
+    # A vehicle in the other lane matches a lane aside as well, on another stretch: with the
+    # highway's 144 x 480 segmenter and a 0.3 tie, 8 of 227 of its frames took such a keyframe,
+    # 3.5 m across and 9-33 m along; kept to 1 m, 1 (Table II y MAE 0.185 -> 0.078 m, a replay; the
+    # README's "A finer segmenter for the highway")
+    relocalize_landmark_max_across_m: float = Field(
+        1.0,
+        ge=0.0,
+        description="... and only where it places the vehicle within this across the road of where the best "
+        "total's does (repeating stretches lie along the road, not across it)",
+    )
     landmark_classes: tuple[str, ...] = Field(
         ("vegetation", "tree", "pole", "traffic_sign", "traffic_light"),
         description="what stands in one place along the road (relocalize_landmark_tie): no lane markings, which repeat",
@@ -1019,9 +1029,10 @@ class KeyframeRefiner:
         """Of ``found`` (keyframe index, registration), the best total, or, with
         ``relocalize_landmark_tie``, of those within that share of it the one whose landmarks
         agree most (a tie by the total), where its keyframe stands ``relocalize_landmark_min_m`` or
-        more from the best total's and faces within ``relocalize_landmark_max_turn_deg`` of it: on
-        another stretch. Landmarks that point to a neighbour of the best point to its own stretch,
-        and the best stands."""
+        more from the best total's, faces within ``relocalize_landmark_max_turn_deg`` of it and
+        places the vehicle within ``relocalize_landmark_max_across_m`` across the road of where it
+        does: on another stretch of the same lane. Landmarks that point to a neighbour of the best
+        point to its own stretch, and those a lane aside to another lane's alias: the best stands."""
         best = int(np.argmax(totals))
         tie = self.conf.relocalize_landmark_tie
         if self._landmark_bits is None or totals[best] <= 0:
@@ -1038,8 +1049,18 @@ class KeyframeRefiner:
         alias = (
             np.hypot(*(a[:2] - b[:2])) >= self.conf.relocalize_landmark_min_m
             and abs(np.rad2deg(angle_diff(a[2], b[2]))) <= self.conf.relocalize_landmark_max_turn_deg
+            and self._across_m(ids, found[pick], found[best]) <= self.conf.relocalize_landmark_max_across_m
         )
         return pick if alias else best
+
+    def _across_m(self, ids: np.ndarray, one: tuple, other: tuple) -> float:
+        """How far across the road two registrations (keyframe index, registration) place the
+        vehicle: their offset normal to their mean heading, along which a chord of a road of
+        constant curvature runs, so stretches of one lane read 0 however far apart they are."""
+        a, b = (se2_compose(self.poses_map[ids[j]], r.pose_rel) for j, r in (one, other))
+        heading = b[2] + 0.5 * angle_diff(a[2], b[2])
+        dx, dy = a[:2] - b[:2]
+        return float(abs(-np.sin(heading) * dx + np.cos(heading) * dy))
 
     def disagreement(self, raster: np.ndarray, pose_map: np.ndarray) -> float:
         """``Registrar.disagreement`` of ``raster`` at ``pose_map`` with the keyframe nearest it (0

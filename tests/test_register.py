@@ -531,10 +531,17 @@ def test_a_landmark_breaks_a_near_tie_between_stretches_that_repeat():
 
     poses_map = np.array([[10.0, 3.0, 0.2], [10.0 + 12.0 * np.cos(0.2), 3.0 + 12.0 * np.sin(0.2), 0.2]])
 
-    def relocalized(tie: float, patch_cols: int, min_m: float = 4.0) -> np.ndarray:
+    def relocalized(
+        tie: float, patch_cols: int, min_m: float = 4.0, across_m: float = 1.0, poses_map: np.ndarray = poses_map
+    ) -> np.ndarray:
         query = scene(True, patch(patch_cols))
         rasters = np.stack([scene(True, None), scene(False, patch(patch_cols))])
-        conf = KeyframeConfig(relocalize_landmark_tie=tie, relocalize_landmark_min_m=min_m, max_distance_m=3.0)
+        conf = KeyframeConfig(
+            relocalize_landmark_tie=tie,
+            relocalize_landmark_min_m=min_m,
+            relocalize_landmark_max_across_m=across_m,
+            max_distance_m=3.0,
+        )
         return KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0).relocalize(
             query, np.arange(2)
         )[0]
@@ -546,6 +553,12 @@ def test_a_landmark_breaks_a_near_tie_between_stretches_that_repeat():
     assert at(relocalized(0.05, 4)) == 0  # 40 cells of terrain against 16 of bush: the bush breaks the tie
     assert at(relocalized(0.05, 128)) == 1  # 1280 cells, a tenth of the total: no longer a tie
     assert at(relocalized(0.05, 4, min_m=13.0)) == 1  # 12 m apart: neighbours, which the total settles
+    # the bush's keyframe a lane (3.5 m) across: it would place the vehicle in the other lane, not
+    # on another stretch of this one, and the total stands unless the guard is wider than a lane
+    lane_aside = poses_map.copy()
+    lane_aside[0, :2] += 3.5 * np.array([-np.sin(0.2), np.cos(0.2)])
+    assert at(relocalized(0.05, 4, poses_map=lane_aside)) == 1
+    assert at(relocalized(0.05, 4, across_m=4.0, poses_map=lane_aside)) == 0
     with pytest.raises(BevError, match="landmark_classes.*kerbstone"):
         KeyframeRefiner(
             base[None],

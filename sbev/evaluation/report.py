@@ -138,7 +138,9 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                 + (
                     f" (of those within {kf.relocalize_landmark_tie:g} of that total, "
                     f"{kf.relocalize_landmark_min_m:g} m or more from it and facing within "
-                    f"{kf.relocalize_landmark_max_turn_deg:g}°, the one whose {', '.join(kf.landmark_classes)} "
+                    f"{kf.relocalize_landmark_max_turn_deg:g}° and placing the vehicle within "
+                    f"{kf.relocalize_landmark_max_across_m:g} m across of it, the one whose "
+                    f"{', '.join(kf.landmark_classes)} "
                     "agree most)"
                     if kf.relocalize_landmark_tie > 0
                     else ""
