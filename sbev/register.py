@@ -167,8 +167,8 @@ class KeyframeConfig(BaseModel):
     relocalize_landmark_max_turn_deg: float = Field(3.0, ge=0.0, description="... and only facing within this of it")
     # A vehicle in the other lane matches a lane aside as well, on another stretch: with the
     # highway's 144 x 480 segmenter and a 0.3 tie, 8 of 227 of its frames took such a keyframe,
-    # 3.5 m across and 9-33 m along; kept to 1 m, 1 (Table II y MAE 0.185 -> 0.078 m, a replay; the
-    # README's "A finer segmenter for the highway")
+    # 3.5 m across and 9-33 m along; with this guard at 1 m, 1 did (Table II y MAE 0.185 -> 0.078 m,
+    # a replay; the README's "A finer segmenter for the highway")
     relocalize_landmark_max_across_m: float = Field(
         1.0,
         ge=0.0,
