@@ -1058,9 +1058,8 @@ class KeyframeRefiner:
         vehicle: their offset normal to their mean heading, along which a chord of a road of
         constant curvature runs, so stretches of one lane read 0 however far apart they are."""
         a, b = (se2_compose(self.poses_map[ids[j]], r.pose_rel) for j, r in (one, other))
-        heading = b[2] + 0.5 * angle_diff(a[2], b[2])
-        dx, dy = a[:2] - b[:2]
-        return float(abs(-np.sin(heading) * dx + np.cos(heading) * dy))
+        mean_heading = b[2] + 0.5 * angle_diff(a[2], b[2])
+        return float(abs(se2_relative(np.array([b[0], b[1], mean_heading]), a)[1]))
 
     def disagreement(self, raster: np.ndarray, pose_map: np.ndarray) -> float:
         """``Registrar.disagreement`` of ``raster`` at ``pose_map`` with the keyframe nearest it (0
