@@ -175,6 +175,17 @@ class KeyframeConfig(BaseModel):
         description="... and only where it places the vehicle within this across the road of where the best "
         "total's does (repeating stretches lie along the road, not across it)",
     )
+    # A keyframe strewn with landmarks (a bush-lined stretch, or terrain the segmenter took for
+    # bush in rain) agreed with the query's few here and there wherever it was registered, and
+    # outscored the keyframe where the vehicle stood, whose landmarks agreed in 0-4 cells (the
+    # highway on adc1695's map, every 4th frame: 13-27 % of frames 4 m or more off along the road).
+    # Off: on the highway suite it took Table II x in the other lane 3.70 -> 3.27 m but in its fog
+    # 3.92 -> 4.05 m, and that fog's node accuracy 98.8 -> 98.6 % (the README's "Landmarks beyond chance")
+    relocalize_landmark_beyond_chance: bool = Field(
+        False,
+        description="relocalize_landmark_tie counts the landmarks' agreement beyond the agreement they would "
+        "reach strewn at random over the cells both the query and the keyframe fill (false: as counted)",
+    )
     landmark_classes: tuple[str, ...] = Field(
         ("vegetation", "tree", "pole", "traffic_sign", "traffic_light"),
         description="what stands in one place along the road (relocalize_landmark_tie): no lane markings, which repeat",
@@ -362,8 +373,9 @@ def _peak(score: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[float,
 
 # a group id as one bit per group plus 0x80 for "occupied": two cells' AND is nonzero where both
 # are occupied and above 0x80 where their groups agree (groups 1..7)
+_OCCUPIED = 0x80
 _BITS = np.zeros(256, np.uint8)
-_BITS[1:8] = 0x80 | (1 << np.arange(7))
+_BITS[1:8] = _OCCUPIED | (1 << np.arange(7))
 if max(_GROUPS_BY_NAME.values()) > 7:  # an eighth group would count as empty
     raise BevError("class groups must fit the seven group bits of _BITS")
 
@@ -399,7 +411,7 @@ def _agreement(
     both_at = _windows(reference, n)[border + shifts_rc[:, 0], border + shifts_rc[:, 1]]  # (K, S, S), a copy
     both_at &= query
     flat = both_at.reshape(len(shifts_rc), -1)
-    occupied = np.uint8(0x80)
+    occupied = np.uint8(_OCCUPIED)
     if flat.shape[1] % 8 == 0:  # eight cells a word: fewer to count
         flat, occupied = flat.view(np.uint64), np.uint64(0x8080808080808080)
     bits = np.bitwise_count(flat).sum(axis=1, dtype=np.int64)  # both occupied + agreeing
@@ -834,6 +846,23 @@ class Registrar:
         """As ``along_agreement``, of the classes a ``bits_of`` table keeps."""
         return self._agreement_at(bits[query], bits[self._references[node]], pose_rel, self.conf.mismatch_weight)
 
+    def chance_agreement(self, bits: np.ndarray, query: np.ndarray, node: int, pose_rel: np.ndarray) -> float:
+        """How many cells of a ``bits_of`` table's classes ``query`` at ``pose_rel`` (as
+        ``along_agreement``) and ``node``'s reference would share by chance: the query's cells of
+        them on cells the reference fills, times the reference's on cells the query fills, over the
+        cells both fill (0 where none is filled by both). A reference full of them shares many with
+        any query wherever it stands."""
+        filled = np.where(self._bits_lut > 0, _OCCUPIED, 0).astype(np.uint8)
+        marked = np.where(bits > 0, _OCCUPIED, 0).astype(np.uint8)
+        q, reference = query, self._references[node]
+        # weight -1 counts the cells both occupy: (1 - 1) [agree] + [both occupied]
+        both = self._agreement_at(filled[q], filled[reference], pose_rel, -1.0)
+        if both <= 0:
+            return 0.0
+        q_on = self._agreement_at(marked[q], filled[reference], pose_rel, -1.0)
+        reference_on = self._agreement_at(filled[q], marked[reference], pose_rel, -1.0)
+        return q_on * reference_on / both
+
     def disagreement(self, query: np.ndarray, node: int, pose_rel: np.ndarray) -> float:
         """Share of the cells that ``query`` at ``pose_rel`` (as ``along_agreement``) and ``node``'s
         reference both fill whose class groups differ (0 where none are filled by both)."""
@@ -1040,10 +1069,7 @@ class KeyframeRefiner:
         near = np.nonzero(totals >= (1.0 - tie) * totals[best])[0]
         if len(near) < 2:
             return best
-        marks = [
-            registrar.agreement_of(self._landmark_bits, raster, int(ids[found[i][0]]), found[i][1].pose_rel)
-            for i in near
-        ]
+        marks = [self._landmarks(registrar, raster, int(ids[found[i][0]]), found[i][1].pose_rel) for i in near]
         pick = int(max(zip(marks, totals[near], near, strict=True))[2])
         a, b = self.poses_map[ids[found[pick][0]]], self.poses_map[ids[found[best][0]]]
         alias = (
@@ -1052,6 +1078,15 @@ class KeyframeRefiner:
             and self._across_m(ids, found[pick], found[best]) <= self.conf.relocalize_landmark_max_across_m
         )
         return pick if alias else best
+
+    def _landmarks(self, registrar: Registrar, raster: np.ndarray, keyframe: int, pose_rel: np.ndarray) -> float:
+        """The agreement of ``raster``'s landmarks with a keyframe's at ``pose_rel``, less what
+        chance gives (``relocalize_landmark_beyond_chance``)."""
+        bits = self._landmark_bits
+        agree = registrar.agreement_of(bits, raster, keyframe, pose_rel)
+        if self.conf.relocalize_landmark_beyond_chance:
+            agree -= registrar.chance_agreement(bits, raster, keyframe, pose_rel)
+        return agree
 
     def _across_m(self, ids: np.ndarray, one: tuple, other: tuple) -> float:
         """How far across the road two registrations (keyframe index, registration) place the

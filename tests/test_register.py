@@ -569,6 +569,46 @@ def test_a_landmark_breaks_a_near_tie_between_stretches_that_repeat():
         )
 
 
+def test_landmarks_count_beyond_what_chance_gives():
+    # two keyframes 12 m apart on a road that repeats. The query sees two bushes. The one it was
+    # seen from saw them too, and missed a patch of terrain the query filled. The other, 12 m on,
+    # took the terrain on both sides for vegetation (a segmenter in rain): it agrees with both
+    # bushes as well, as it would with any bush anywhere, and wins the total by the patch
+    ids = {n: i for i, n in enumerate(NAMES)}
+    base = highway(0)
+    bushes = [(60, 20), (90, 110)]
+    query = base.copy()
+    for r, c in bushes:
+        query[r : r + 2, c : c + 2] = ids["vegetation"]
+    seen = query.copy()
+    seen[14:24, :4] = 0  # the patch it missed
+    strewn = base.copy()
+    strewn[:, :30] = strewn[:, 98:] = ids["vegetation"]
+    rasters = np.stack([seen, strewn])
+    poses_map = np.array([[10.0, 3.0, 0.2], [10.0 + 12.0 * np.cos(0.2), 3.0 + 12.0 * np.sin(0.2), 0.2]])
+    reg = Registrar(rasters, SPEC, NAMES, RegisterConfig())
+    bits = reg.bits_of(("vegetation",))
+    # by chance: the query's 8 bush cells on cells the keyframe fills, times the keyframe's
+    # vegetation on cells the query fills, over the cells both fill
+    filled_both = np.count_nonzero((strewn > 0) & (query > 0))
+    assert reg.agreement_of(bits, query, 1, np.zeros(3)) == 8
+    assert reg.chance_agreement(bits, query, 1, np.zeros(3)) == pytest.approx(8 * 2 * 30 * 128 / filled_both)
+    assert reg.chance_agreement(bits, query, 0, np.zeros(3)) == pytest.approx(8 * 8 / np.count_nonzero(seen))
+    assert reg.chance_agreement(bits, np.zeros_like(query), 0, np.zeros(3)) == 0.0  # nothing filled by both
+
+    def relocalized(beyond_chance: bool) -> int:
+        conf = KeyframeConfig(
+            relocalize_landmark_tie=0.05, relocalize_landmark_beyond_chance=beyond_chance, max_distance_m=3.0
+        )
+        pose = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0).relocalize(
+            query, np.arange(2)
+        )[0]
+        return int(np.argmin(np.hypot(*(poses_map[:, :2] - pose[:2]).T)))
+
+    assert relocalized(False) == 1  # 8 cells each: the total decides, 12 m off
+    assert relocalized(True) == 0  # 8 against 8 less the 3.8 any query's bushes would find there
+
+
 def test_relocalization_reaches_a_vehicle_a_lane_aside_of_the_keyframes():
     # the map's vehicle drove one lane, the query's the next, 3 m across: beyond the near step's
     # window across a keyframe (0.5 m here, run after relocalizing too), within relocalize_y_m's

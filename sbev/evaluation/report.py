@@ -141,7 +141,7 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                     f"{kf.relocalize_landmark_max_turn_deg:g}° and placing the vehicle within "
                     f"{kf.relocalize_landmark_max_across_m:g} m across of it, the one whose "
                     f"{', '.join(kf.landmark_classes)} "
-                    "agree most)"
+                    + ("agree most beyond chance)" if kf.relocalize_landmark_beyond_chance else "agree most)")
                     if kf.relocalize_landmark_tie > 0
                     else ""
                 )
