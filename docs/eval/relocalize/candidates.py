@@ -5,7 +5,7 @@ relocalization figures; not part of the package).
     python docs/eval/relocalize/candidates.py select BUNDLE OUT.npy [OUT.npy ...]
     python docs/eval/relocalize/candidates.py window BUNDLE DRIVE EVERY Y [Y ...] [--cache DIR]
     python docs/eval/relocalize/candidates.py tie BUNDLE DRIVE EVERY SHARE [SHARE ...] [--cache DIR]
-        [--oracle labels depth]
+        [--oracle labels depth] [--beyond-chance on|off]
     python docs/eval/relocalize/candidates.py shares BUNDLE DRIVE EVERY [--cache DIR]
 
 ``collect`` registers every ``EVERY``-th frame of a drive against each keyframe of its true node,
@@ -17,9 +17,11 @@ the refined agreements only (``relocalize`` applies it to the coarse ones first)
 prints Table II on every ``EVERY``-th frame as ``sbev eval`` computes it, for each ``relocalize_y_m``
 ``Y`` (the map's other keyframe settings, share 0.7 and weight 2, no second relocalization).
 ``tie`` prints Table II on every ``EVERY``-th frame as ``sbev eval`` computes it for each
-``relocalize_landmark_tie`` ``SHARE`` (the map's other settings). ``shares`` relocalizes every
-``EVERY``-th frame once (no second pass) and prints how much its pose disagrees with its nearest
-keyframe (``KeyframeRefiner.disagreement``), and Table II by that share.
+``relocalize_landmark_tie`` ``SHARE`` (the map's other settings; ``relocalize_landmark_beyond_chance``
+as ``--beyond-chance`` says), with the median of the x errors and the share of frames 4 m or more
+off. ``shares`` relocalizes every ``EVERY``-th frame once (no second pass) and prints how much its
+pose disagrees with its nearest keyframe (``KeyframeRefiner.disagreement``), and Table II by that
+share.
 """
 
 from __future__ import annotations
@@ -141,11 +143,16 @@ def tie(args: argparse.Namespace) -> None:
     at = np.arange(0, len(drive), args.every)
     truth_rel = se2_relative(bundle.nodes_map[true_node[at]], drive.poses_map[at])
     for share in args.share:
-        loc = relocalizing(bundle, {"relocalize_landmark_tie": share})
-        e = fine_errors(loc.fine_given_node(true_node[at], loc.encode(rasters[at]), rasters[at]), truth_rel)
+        update = {"relocalize_landmark_tie": share}
+        if args.beyond_chance is not None:
+            update["relocalize_landmark_beyond_chance"] = args.beyond_chance == "on"
+        loc = relocalizing(bundle, update)
+        fine = loc.fine_given_node(true_node[at], loc.encode(rasters[at]), rasters[at])
+        e = fine_errors(fine, truth_rel)
+        off = np.abs(fine[:, 0] - truth_rel[:, 0])
         print(
             f"{args.drive.name} relocalize_landmark_tie {share:g}: x {e['mae_x_m']:.3f} y {e['mae_y_m']:.3f} "
-            f"theta {e['mae_theta_deg']:.3f}",
+            f"theta {e['mae_theta_deg']:.3f}; x median {np.median(off):.3f}, 4 m or more off {np.mean(off >= 4):.3f}",
             flush=True,
         )
 
@@ -201,6 +208,12 @@ def main() -> None:
         choices=["labels", "depth"],
         default=[],
         help="ground truth instead of the camera pipeline (a map built so)",
+    )
+    t.add_argument(
+        "--beyond-chance",
+        choices=["on", "off"],
+        default=None,
+        help="relocalize_landmark_beyond_chance instead of the map's",
     )
     _on_a_drive(sub, "shares")
     args = ap.parse_args()
