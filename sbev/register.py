@@ -560,6 +560,7 @@ class Registrar:
         self._class_names = tuple(class_names)
         # class id -> _bits of its group (of its group among along_classes)
         self._bits_lut = _BITS[self._lut]
+        self._filled_lut = np.where(self._lut > 0, _OCCUPIED, 0).astype(np.uint8)  # class id -> occupied alone
         self._along_bits = self.bits_of(conf.along_classes, "along_classes") if conf.along_classes else None
         self._n_groups = int(self._lut.max())
         self._references = references
@@ -852,15 +853,14 @@ class Registrar:
         them on cells the reference fills, times the reference's on cells the query fills, over the
         cells both fill (0 where none is filled by both). A reference full of them shares many with
         any query wherever it stands."""
-        filled = np.where(self._bits_lut > 0, _OCCUPIED, 0).astype(np.uint8)
-        marked = np.where(bits > 0, _OCCUPIED, 0).astype(np.uint8)
-        q, reference = query, self._references[node]
+        filled, marked = self._filled_lut, np.where(bits > 0, _OCCUPIED, 0).astype(np.uint8)
+        reference = self._references[node]
         # weight -1 counts the cells both occupy: (1 - 1) [agree] + [both occupied]
-        both = self._agreement_at(filled[q], filled[reference], pose_rel, -1.0)
+        both = self._agreement_at(filled[query], filled[reference], pose_rel, -1.0)
         if both <= 0:
             return 0.0
-        q_on = self._agreement_at(marked[q], filled[reference], pose_rel, -1.0)
-        reference_on = self._agreement_at(filled[q], marked[reference], pose_rel, -1.0)
+        q_on = self._agreement_at(marked[query], filled[reference], pose_rel, -1.0)
+        reference_on = self._agreement_at(filled[query], marked[reference], pose_rel, -1.0)
         return q_on * reference_on / both
 
     def disagreement(self, query: np.ndarray, node: int, pose_rel: np.ndarray) -> float:
