@@ -31,6 +31,7 @@ from sbev.bev import BevSpec, pix_from_vehicle
 from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_compose, se2_relative, se2_weighted_mean
 from sbev.keyframe_fill import KeyframeFillConfig, fill_from_behind
+from sbev.keyframe_gaps import relocalize_reach_m
 
 # class id -> group (0 = not scored). Classes a segmenter confuses in bad weather share a group;
 # few groups keep the DFTs few. Lane markings have their own: they are the long thin lines that fix
@@ -195,6 +196,18 @@ class KeyframeConfig(BaseModel):
     # README); 3.5 m keeps the near step's DFT size on 0.2 m cells (the coarse pass's pad)
     relocalize_y_m: float = Field(
         3.5, gt=0.0, description="relocalizing, the half-window across each keyframe (the near step keeps search's)"
+    )
+    # Keyframes stand spacing_m apart but twice that where the build held a frame out (the same-run
+    # split) or the mapping vehicle sped up: a vehicle half-way between two lay beyond both windows,
+    # and a repeating stretch elsewhere won (the highway's same-run, Table II x MAE 1.70 -> 0.11 m
+    # with 0.3, its new drives' 2.5-3.6 -> 2.4-3.5 m, every 2nd frame; 0.6 reached too far: the
+    # README's "Relocalization reaches across the keyframes' gaps")
+    relocalize_gap_margin_m: float | None = Field(
+        0.3,
+        ge=0.0,
+        description="relocalizing, each keyframe's half-window along the road reaches half-way to its farther "
+        "neighbour in its lane plus this (sbev.keyframe_gaps), never under search.search_x_m nor over "
+        "prior_window_m (a quarter of the dashes' period); None: search.search_x_m for every keyframe",
     )
     # In fog and snow the segmenter labels whole regions another class than the map's (terrain as
     # building, 1658 cells of one fog frame); counted against, they drew the relocalized pose metres
@@ -927,6 +940,9 @@ class KeyframeRefiner:
         self._near_window = (near_x, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
         self._prior_cap = (prior_x, *self._near_window[1:])  # a prior's window may reach this far
         self._relocalize_window = (near_x, search.search_y_m, float(np.deg2rad(relocalize_deg)))
+        self._relocalize_x_m = relocalize_reach_m(
+            self.poses_map, near_x, prior_x, conf.relocalize_gap_margin_m, float(np.deg2rad(conf.max_heading_deg))
+        )
         self._registrar = Registrar(rasters, spec, class_names, search, cache_size=conf.cache_size)
         self._landmark_bits = (
             self._registrar.bits_of(conf.landmark_classes, "landmark_classes") if conf.relocalize_landmark_tie else None
@@ -1019,8 +1035,9 @@ class KeyframeRefiner:
 
     def relocalize(self, raster: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, float]:
         """Without a prior worth trusting: ``raster`` registered against each keyframe in ``ids``
-        (a node's), from the keyframe's own pose, within the near step's translation window and
-        the ``relocalize_deg`` heading window; the best refined agreement of those within
+        (a node's), from the keyframe's own pose, within its ``relocalize_windows`` (along the road
+        as far as its gaps to its neighbours need, across ``relocalize_y_m``, in heading
+        ``relocalize_deg``); the best refined agreement of those within
         ``relocalize_share`` wins, and the near step (``register``) runs from its pose. Where that
         pose disagrees with its nearest keyframe on more than ``relocalize_disagreement`` of the
         cells both fill, all of it runs again with ``relocalize_mismatch_weight``, and its pose is
@@ -1033,8 +1050,14 @@ class KeyframeRefiner:
             pose, score = self._relocalize(raster, ids, self._robust)
         return pose, score
 
+    def relocalize_windows(self, ids: np.ndarray) -> list[tuple[float, float, float]]:
+        """Relocalization's half-windows (x m, y m, heading rad), one per keyframe in ``ids``: along
+        the road as far as ``relocalize_gap_margin_m`` says, across and in heading alike."""
+        _, y_m, heading_rad = self._relocalize_window
+        return [(float(self._relocalize_x_m[i]), y_m, heading_rad) for i in np.asarray(ids, int)]
+
     def _relocalize(self, raster: np.ndarray, ids: np.ndarray, registrar: Registrar) -> tuple[np.ndarray, float]:
-        windows = [self._relocalize_window] * len(ids)
+        windows = self.relocalize_windows(ids)
         found = registrar.register_close(raster, ids, np.zeros((len(ids), 3)), windows, self.conf.relocalize_share)
         w = self.conf.relocalize_along_weight
         if len(found) > 1 and (w > 0 or self._landmark_bits is not None):

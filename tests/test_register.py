@@ -632,6 +632,41 @@ def test_relocalization_reaches_a_vehicle_a_lane_aside_of_the_keyframes():
     assert error_m(KeyframeConfig(search=near, relocalize_y_m=0.5)) > 0.5
 
 
+def test_relocalization_reaches_a_vehicle_half_way_across_a_gap_between_keyframes():
+    # keyframes 3 m apart where the build held the frame between them out: the query, half-way,
+    # stands 1.5 m from both, beyond the near step's 1 m. A stretch 40 m on that repeats it (the
+    # query's own view but for its farthest row) was within reach and won; reaching half-way plus
+    # 0.3 m (up to prior_search_x_m), the query's own stretch wins
+    base = highway(0)
+    truth_rel = np.array([1.5, 0.0, 0.0])  # in keyframe 0's frame
+    query = seen_from(base, truth_rel)
+    alias = query.copy()
+    alias[:2] = 0
+    start = np.array([2.0, 1.0, 0.3])
+    poses_map = np.array([se2_compose(start, np.array([x, 0.0, 0.0])) for x in (0.0, 3.0, 40.0)])
+    rasters = np.stack([base, seen_from(base, np.array([3.0, 0.0, 0.0])), alias])
+    truth = se2_compose(start, truth_rel)
+    near = RegisterConfig(search_x_m=1.0, search_y_m=0.5, search_deg=1.5)
+
+    def error_m(margin_m: float | None) -> float:
+        conf = KeyframeConfig(
+            search=near,
+            prior_search_x_m=2.0,
+            relocalize_gap_margin_m=margin_m,
+            relocalize_landmark_tie=0.0,
+            max_distance_m=3.0,
+        )
+        refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0)
+        assert [w[0] for w in refiner.relocalize_windows(np.arange(3))] == (
+            [1.0] * 3 if margin_m is None else [2.0] * 3
+        )
+        return float(np.hypot(*(refiner.relocalize(query, np.arange(3))[0][:2] - truth[:2])))
+
+    assert error_m(None) > 30.0  # the near step's window everywhere: the stretch 40 m on
+    assert error_m(0.3) < 0.2
+    assert KeyframeConfig().relocalize_gap_margin_m == 0.3
+
+
 def test_disagreement_is_the_share_of_cells_both_fill_whose_groups_differ():
     ids = {n: i for i, n in enumerate(NAMES)}
     ref = street(3)

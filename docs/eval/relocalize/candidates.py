@@ -86,7 +86,7 @@ def collect(args: argparse.Namespace) -> None:
         ids = loc._keyframes_of_node[int(true_node[f])]
         if not len(ids):
             continue
-        window = [refiner._relocalize_window] * len(ids)
+        window = refiner.relocalize_windows(ids)
         for j, r in registrar.register_close(rasters[f], ids, np.zeros((len(ids), 3)), window, 0.0):
             pose = se2_compose(refiner.poses_map[ids[j]], r.pose_rel)
             near = refiner.register(rasters[f][None], pose[None])
