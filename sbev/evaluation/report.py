@@ -130,7 +130,14 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                 f"({kf.spacing_m:g} m apart or turned "
                 f"{kf.spacing_deg:g}°; the poses of those agreeing within "
                 f"{kf.fuse_share:g} of the best averaged), or, without a prior, "
-                "every keyframe of the node reached, of those within "
+                "every keyframe of the node reached"
+                + (
+                    f" (each searched along the road half-way to its farther neighbour in its lane plus "
+                    f"{kf.relocalize_gap_margin_m:g} m, {kf.search.search_x_m:g}-{kf.prior_window_m:g} m)"
+                    if kf.relocalize_gap_margin_m is not None and kf.prior_window_m > kf.search.search_x_m
+                    else ""
+                )
+                + ", of those within "
                 f"{kf.relocalize_share:g} of the best coarse agreement the best "
                 "refined agreement plus "
                 f"{kf.relocalize_along_weight:g} times that of the classes that "

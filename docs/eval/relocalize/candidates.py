@@ -5,7 +5,7 @@ relocalization figures; not part of the package).
     python docs/eval/relocalize/candidates.py select BUNDLE OUT.npy [OUT.npy ...]
     python docs/eval/relocalize/candidates.py window BUNDLE DRIVE EVERY Y [Y ...] [--cache DIR]
     python docs/eval/relocalize/candidates.py tie BUNDLE DRIVE EVERY SHARE [SHARE ...] [--cache DIR]
-        [--oracle labels depth] [--beyond-chance on|off]
+        [--oracle labels depth] [--beyond-chance on|off] [--gap-margin M|none] [--held-out SUITE]
     python docs/eval/relocalize/candidates.py shares BUNDLE DRIVE EVERY [--cache DIR]
 
 ``collect`` registers every ``EVERY``-th frame of a drive against each keyframe of its true node,
@@ -18,10 +18,11 @@ prints Table II on every ``EVERY``-th frame as ``sbev eval`` computes it, for ea
 ``Y`` (the map's other keyframe settings, share 0.7 and weight 2, no second relocalization).
 ``tie`` prints Table II on every ``EVERY``-th frame as ``sbev eval`` computes it for each
 ``relocalize_landmark_tie`` ``SHARE`` (the map's other settings; ``relocalize_landmark_beyond_chance``
-as ``--beyond-chance`` says), with the median of the x errors and the share of frames 4 m or more
-off. ``shares`` relocalizes every ``EVERY``-th frame once (no second pass) and prints how much its
-pose disagrees with its nearest keyframe (``KeyframeRefiner.disagreement``), and Table II by that
-share.
+as ``--beyond-chance`` says, ``relocalize_gap_margin_m`` as ``--gap-margin`` does), with the median
+of the x errors and the share of frames 4 m or more off; ``--held-out SUITE`` scores the suite's
+same-run frames instead (DRIVE its first map drive). ``shares`` relocalizes every ``EVERY``-th
+frame once (no second pass) and prints how much its pose disagrees with its nearest keyframe
+(``KeyframeRefiner.disagreement``), and Table II by that share.
 """
 
 from __future__ import annotations
@@ -138,14 +139,27 @@ def window(args: argparse.Namespace) -> None:
         )
 
 
+def held_out(suite_path: Path, drive_path: Path) -> np.ndarray:
+    """The frames of a suite's same-run test (``split_of`` 0): those of its first map drive,
+    ``drive_path``, that the build held out of training, as ``sbev eval`` scores them."""
+    from models.build import split_frames
+    from sbev.evaluation.runner import _build_conf
+    from sbev.evaluation.suite import load_suite
+
+    split = split_frames([drive_path], _build_conf(load_suite(suite_path), "base", (), None))
+    return np.sort(split.index[(split.drive == 0) & ~split.train])
+
+
 def tie(args: argparse.Namespace) -> None:
     bundle, drive, rasters, true_node = load_test(args.bundle, args.drive, args.cache, tuple(args.oracle))
-    at = np.arange(0, len(drive), args.every)
+    at = held_out(args.held_out, args.drive)[:: args.every] if args.held_out else np.arange(0, len(drive), args.every)
     truth_rel = se2_relative(bundle.nodes_map[true_node[at]], drive.poses_map[at])
     for share in args.share:
         update = {"relocalize_landmark_tie": share}
         if args.beyond_chance is not None:
             update["relocalize_landmark_beyond_chance"] = args.beyond_chance == "on"
+        if args.gap_margin is not None:
+            update["relocalize_gap_margin_m"] = None if args.gap_margin == "none" else float(args.gap_margin)
         loc = relocalizing(bundle, update)
         fine = loc.fine_given_node(true_node[at], loc.encode(rasters[at]), rasters[at])
         e = fine_errors(fine, truth_rel)
@@ -214,6 +228,19 @@ def main() -> None:
         choices=["on", "off"],
         default=None,
         help="relocalize_landmark_beyond_chance instead of the map's",
+    )
+    t.add_argument(
+        "--gap-margin",
+        default=None,
+        metavar="M|none",
+        help="relocalize_gap_margin_m instead of the map's (none: the near step's window for every keyframe)",
+    )
+    t.add_argument(
+        "--held-out",
+        type=Path,
+        default=None,
+        metavar="SUITE",
+        help="score the suite's same-run frames (DRIVE its first map drive; every EVERY-th of them)",
     )
     _on_a_drive(sub, "shares")
     args = ap.parse_args()
