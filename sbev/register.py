@@ -939,7 +939,8 @@ class KeyframeRefiner:
         )
         self._near_window = (near_x, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
         self._prior_cap = (prior_x, *self._near_window[1:])  # a prior's window may reach this far
-        self._relocalize_window = (near_x, search.search_y_m, float(np.deg2rad(relocalize_deg)))
+        # along the road each keyframe reaches its own way (relocalize_windows); across and in heading alike
+        self._relocalize_y_heading = (search.search_y_m, float(np.deg2rad(relocalize_deg)))
         self._relocalize_x_m = relocalize_reach_m(
             self.poses_map, near_x, prior_x, conf.relocalize_gap_margin_m, float(np.deg2rad(conf.max_heading_deg))
         )
@@ -1053,7 +1054,7 @@ class KeyframeRefiner:
     def relocalize_windows(self, ids: np.ndarray) -> list[tuple[float, float, float]]:
         """Relocalization's half-windows (x m, y m, heading rad), one per keyframe in ``ids``: along
         the road as far as ``relocalize_gap_margin_m`` says, across and in heading alike."""
-        _, y_m, heading_rad = self._relocalize_window
+        y_m, heading_rad = self._relocalize_y_heading
         return [(float(self._relocalize_x_m[i]), y_m, heading_rad) for i in np.asarray(ids, int)]
 
     def _relocalize(self, raster: np.ndarray, ids: np.ndarray, registrar: Registrar) -> tuple[np.ndarray, float]:

@@ -221,6 +221,12 @@ def run_baselines(
     return out
 
 
+def held_out_frames(split, drive: int) -> np.ndarray:
+    """The frames of map drive ``drive`` that the build held out of training (a same-run test's),
+    in order; ``split`` is ``models.build.split_frames``'s table."""
+    return np.sort(split.index[(split.drive == drive) & ~split.train])
+
+
 def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, progress: bool = True) -> dict:
     from models.build import split_frames
     from sbev.evaluation import report
@@ -237,7 +243,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     for t in suite.tests:
         if t.split_of is not None:
             path = map_paths[t.split_of]
-            scored = split.index[(split.drive == t.split_of) & ~split.train]
+            scored = held_out_frames(split, t.split_of)
             sim = sim_config(suite, suite.map[t.split_of])
         else:
             sim = sim_config(suite, t.drive())
@@ -249,7 +255,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
                 t.name,
                 drive,
                 path,
-                np.arange(len(drive)) if scored is None else np.sort(scored),
+                np.arange(len(drive)) if scored is None else scored,
                 sim.lane,  # None for a robot: it rides the sidewalk
                 sim.weather,
                 sim.rig,
