@@ -199,10 +199,10 @@ def test_a_suites_run_time_options_are_the_localizers(tmp_path):
 
 
 def test_a_suites_build_overrides_merge_into_the_defaults_at_every_depth():
-    from sbev.evaluation.runner import _build_conf
+    from sbev.evaluation.runner import build_conf
 
     suite = load_suite(SUITES / "highway.json")
-    conf = _build_conf(suite, "base", (), None)
+    conf = build_conf(suite, "base", (), None)
     keyframes = conf.fine_pose.keyframes
     assert keyframes.behind_first is True and keyframes.candidates == 1  # the highway's: the nearest behind
     assert conf.fine_pose.method == "register" and keyframes.fuse_share == 0.8  # the rest: defaults
@@ -210,8 +210,11 @@ def test_a_suites_build_overrides_merge_into_the_defaults_at_every_depth():
     # the windows along the road are the build's to widen from the dashes it measures
     assert keyframes.windows_from_dashes and keyframes.prior_search_x_m is None
     assert keyframes.search.search_x_m == 1.5 and keyframes.search.along_window_m == 1.5
-    kitti = _build_conf(load_suite(SUITES / "kitti00-weathers.json"), "base", (), None)
+    kitti = build_conf(load_suite(SUITES / "kitti00-weathers.json"), "base", (), None)
     assert kitti.fine_pose.keyframes.behind_first is False
+    photometric = kitti.segmenter.photometric  # three levels down: the one key set, its siblings the preset's
+    assert photometric.surface_p == 0.8 and kitti.segmenter.epochs == 18
+    assert photometric.shade_p == 0.0 and photometric.gamma == conf.segmenter.photometric.gamma
 
 
 def test_vote_prefers_the_node_with_most_weight():

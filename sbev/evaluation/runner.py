@@ -63,7 +63,9 @@ def sim_config(suite: Suite, spec: DriveSpec) -> SimConfig:
     )
 
 
-def _build_conf(suite: Suite, ablation: str, oracle: tuple[str, ...], segmenter: Path | None):
+def build_conf(suite: Suite, ablation: str, oracle: tuple[str, ...], segmenter: Path | None):
+    """The map-building config a suite's map (of ``ablation``, on ground truth where ``oracle``
+    says, with ``segmenter`` instead of training one) is built with: its preset and its overrides."""
     try:
         from models.config import resolve
     except ImportError as exc:
@@ -238,7 +240,7 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     _log(progress, f"suite {suite.name}: {len(suite.map)} mapping drive(s), {len(suite.tests)} test(s); cache {cache}")
     map_paths = [simulated_drive(cache, sim_config(suite, s), workers, progress) for s in suite.map]
     tests: list[TestData] = []
-    base_conf = _build_conf(suite, "base", (), None)
+    base_conf = build_conf(suite, "base", (), None)
     split = split_frames(map_paths, base_conf)
     for t in suite.tests:
         if t.split_of is not None:
@@ -274,12 +276,12 @@ def main(suite: Suite, out: Path, workers: int = 1, cache: Path | None = None, p
     for abl in suite.ablations:
         if abl != "base":
             _log(progress, f"map: ablation {abl}")
-            variants[abl] = (build_map(cache, _build_conf(suite, abl, (), seg), map_paths, progress), ())
+            variants[abl] = (build_map(cache, build_conf(suite, abl, (), seg), map_paths, progress), ())
     if suite.oracle:
         oracle = tuple(sorted(suite.oracle))
         _log(progress, f"map: oracle {'+'.join(oracle)}")
         variants["oracle:" + "+".join(oracle)] = (
-            build_map(cache, _build_conf(suite, "base", oracle, None), map_paths, progress),
+            build_map(cache, build_conf(suite, "base", oracle, None), map_paths, progress),
             oracle,
         )
     timings["maps_s"] = time.perf_counter() - t

@@ -143,10 +143,10 @@ def held_out(suite_path: Path, drive_path: Path) -> np.ndarray:
     """The frames of a suite's same-run test (``split_of`` 0): those of its first map drive,
     ``drive_path``, that the build held out of training, as ``sbev eval`` scores them."""
     from models.build import split_frames
-    from sbev.evaluation.runner import _build_conf, held_out_frames
+    from sbev.evaluation.runner import build_conf, held_out_frames
     from sbev.evaluation.suite import load_suite
 
-    return held_out_frames(split_frames([drive_path], _build_conf(load_suite(suite_path), "base", (), None)), 0)
+    return held_out_frames(split_frames([drive_path], build_conf(load_suite(suite_path), "base", (), None)), 0)
 
 
 def tie(args: argparse.Namespace) -> None:
