@@ -103,6 +103,23 @@ class KeyframeConfig(BaseModel):
     )
     search: RegisterConfig = RegisterConfig(search_x_m=1.5, search_y_m=1.0, search_deg=1.5)
     candidates: int = Field(2, ge=1, le=8, description="nearest keyframes registered against")
+    # A relocalization has one frame and no filter to average its noise: each keyframe's own stereo
+    # and segmenter errors move its registration a few centimetres its own way, and more keyframes
+    # fused average that out (KITTI 00, Table II; the README's "Relocalization fuses more keyframes").
+    # Tracking keeps candidates: the filter averages frames, and each keyframe costs a tracked frame time
+    relocalize_candidates: int | None = Field(
+        6,
+        ge=1,
+        le=8,
+        description="relocalizing, the near step from the keyframe found fuses this many nearest keyframes "
+        "(None: candidates)",
+    )
+    relocalize_fuse_share: float | None = Field(
+        0.6,
+        gt=0.0,
+        le=1.0,
+        description="relocalizing, the near step's fuse_share (None: fuse_share)",
+    )
     # A registration is drawn toward its keyframe's viewpoint, more from behind it: on the highway
     # (a keyframe every 2.4 m) from the truth against one keyframe, 0.6 m ahead for a vehicle 1-2.5 m
     # behind it, 0.05-0.3 m back for one as far ahead; on KITTI 00 (a keyframe every 2 m, frames a
@@ -956,9 +973,9 @@ class KeyframeRefiner:
             else None
         )
 
-    def near(self, pose_map: np.ndarray) -> np.ndarray:
-        """Ids of the candidate keyframes for a vehicle at ``pose_map``, nearest first (with
-        ``behind_first``, those behind it first)."""
+    def near(self, pose_map: np.ndarray, count: int | None = None) -> np.ndarray:
+        """Ids of the ``count`` (default ``candidates``) candidate keyframes for a vehicle at
+        ``pose_map``, nearest first (with ``behind_first``, those behind it first)."""
         c = self.conf
         dist = np.hypot(*(self.poses_map[:, :2] - pose_map[:2]).T)
         turn = np.abs(angle_diff(self.poses_map[:, 2], pose_map[2]))
@@ -968,7 +985,7 @@ class KeyframeRefiner:
             kf = self.poses_map[ok]
             ahead_m = np.cos(kf[:, 2]) * (pose_map[0] - kf[:, 0]) + np.sin(kf[:, 2]) * (pose_map[1] - kf[:, 1])
             rank = rank + np.where(ahead_m >= 0.0, 0.0, 2.0 * c.max_distance_m)  # the vehicle ahead of it first
-        return ok[np.argsort(rank, kind="stable")[: c.candidates]]
+        return ok[np.argsort(rank, kind="stable")[: count or c.candidates]]
 
     def register(
         self,
@@ -984,7 +1001,8 @@ class KeyframeRefiner:
         ``KeyframeConfig``); score and spread are the best's.
         ``climb``: the guesses are within a few cells of the truth (a confident tracker's), and the
         registration climbs from them instead of searching the window (``Registrar.register_close``)."""
-        return self._register(rasters, poses_map, half_windows, climb, self._registrar)
+        c = self.conf
+        return self._register(rasters, poses_map, half_windows, climb, self._registrar, c.candidates, c.fuse_share)
 
     def _register(
         self,
@@ -993,13 +1011,14 @@ class KeyframeRefiner:
         half_windows: np.ndarray | None,
         climb: bool,
         registrar: Registrar,
+        candidates: int,
+        share: float,
     ) -> KeyframeFit:
         out = np.full((len(rasters), 3), np.nan)
         scores, spreads = np.full(len(rasters), np.nan), np.full(len(rasters), np.nan)
         wins = self._windows(half_windows, len(rasters))
-        share = self.conf.fuse_share
         for i, (raster, pose) in enumerate(zip(rasters, np.asarray(poses_map, np.float64), strict=True)):
-            ids = self.near(pose)
+            ids = self.near(pose, candidates)
             if len(ids):
                 kf = self.poses_map[ids]
                 rel, win = se2_relative(kf, pose[None]), [wins[i]] * len(ids)
@@ -1073,7 +1092,16 @@ class KeyframeRefiner:
         pose, score = se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
         # the keyframe that agreed best may stand metres from the vehicle, and alone: the near step
         # fuses the nearest ones (KITTI 00 on one map, Table II x MAE fog 0.44 -> 0.36 m, rain 0.21 -> 0.15)
-        near = self._register(raster[None], pose[None], None, False, registrar)
+        c = self.conf
+        near = self._register(
+            raster[None],
+            pose[None],
+            None,
+            False,
+            registrar,
+            c.relocalize_candidates or c.candidates,
+            c.relocalize_fuse_share or c.fuse_share,
+        )
         if np.isfinite(near.scores[0]):
             pose, score = near.poses_map[0], float(near.scores[0])
         return pose, score

@@ -283,6 +283,35 @@ def test_relocalization_finds_the_keyframe_the_query_was_seen_near_without_a_gue
     assert np.isnan(refiner.relocalize(ref, np.zeros(0, np.int64))[1])  # nothing to try
 
 
+def test_relocalization_fuses_its_own_count_of_keyframes_and_tracking_keeps_candidates():
+    # keyframes 2 m apart along a street, each seen 0.5 m across from where its pose says (its own
+    # stereo error): the two nearest the query err the same way, the next two the other way, so
+    # four fused cancel what two do not
+    ref = street(12)
+    along = np.array([0.0, 2.0, 4.0, 6.0, 8.0, 10.0])
+    error_y_m = np.array([-0.5, -0.5, 0.5, 0.5, -0.5, -0.5])
+    rasters = np.stack([seen_from(ref, np.array([x, e, 0.0])) for x, e in zip(along, error_y_m, strict=True)])
+    poses_map = np.stack([along, np.zeros(6), np.zeros(6)], axis=1)
+    truth = np.array([5.0, 0.0, 0.0])
+    query = seen_from(ref, truth)
+
+    def refiner(**update) -> KeyframeRefiner:
+        conf = KeyframeConfig(relocalize_landmark_tie=0.0, relocalize_along_weight=0.0, **update)
+        return KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0)
+
+    def across_m(pose: np.ndarray) -> float:
+        return float(abs(pose[1] - truth[1]))
+
+    two = refiner(relocalize_candidates=2, relocalize_fuse_share=1.0)
+    four = refiner(relocalize_candidates=4, relocalize_fuse_share=0.5)
+    assert across_m(two.relocalize(query, np.arange(6))[0]) > 0.35  # both nearest err +0.5 m alike
+    assert across_m(four.relocalize(query, np.arange(6))[0]) < 0.2
+    # tracking fuses candidates (2) whatever relocalizing does
+    tracked = four.register(query[None], truth[None]).poses_map[0]
+    assert across_m(tracked) > 0.35
+    assert KeyframeConfig().relocalize_candidates > KeyframeConfig().candidates
+
+
 def test_keyframe_registration_keeps_to_the_windows_it_is_given():
     ref = street(11)
     poses_map = np.array([[0.0, 0.0, 0.0]])

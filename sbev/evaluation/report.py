@@ -152,7 +152,9 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                     if kf.relocalize_landmark_tie > 0
                     else ""
                 )
-                + ", then the near step from its pose (all of it again with "
+                + f", then the near step from its pose against its {kf.relocalize_candidates or kf.candidates} "
+                f"nearest keyframes (those within {kf.relocalize_fuse_share or kf.fuse_share:g} of the best "
+                "averaged; all of it again with "
                 f"mismatch weight {kf.relocalize_mismatch_weight:g} where that pose "
                 "disagrees with its nearest keyframe on more than "
                 f"{kf.relocalize_disagreement:g} of the cells both fill)"

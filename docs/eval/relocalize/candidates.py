@@ -6,6 +6,8 @@ relocalization figures; not part of the package).
     python docs/eval/relocalize/candidates.py window BUNDLE DRIVE EVERY Y [Y ...] [--cache DIR]
     python docs/eval/relocalize/candidates.py tie BUNDLE DRIVE EVERY SHARE [SHARE ...] [--cache DIR]
         [--oracle labels depth] [--beyond-chance on|off] [--gap-margin M|none] [--held-out SUITE]
+    python docs/eval/relocalize/candidates.py config BUNDLE DRIVE EVERY JSON [JSON ...] [--cache DIR]
+        [--oracle labels depth] [--held-out SUITE]
     python docs/eval/relocalize/candidates.py shares BUNDLE DRIVE EVERY [--cache DIR]
 
 ``collect`` registers every ``EVERY``-th frame of a drive against each keyframe of its true node,
@@ -20,7 +22,8 @@ prints Table II on every ``EVERY``-th frame as ``sbev eval`` computes it, for ea
 ``relocalize_landmark_tie`` ``SHARE`` (the map's other settings; ``relocalize_landmark_beyond_chance``
 as ``--beyond-chance`` says, ``relocalize_gap_margin_m`` as ``--gap-margin`` does), with the median
 of the x errors and the share of frames 4 m or more off; ``--held-out SUITE`` scores the suite's
-same-run frames instead (DRIVE its first map drive). ``shares`` relocalizes every ``EVERY``-th
+same-run frames instead (DRIVE its first map drive). ``config`` prints the same Table II once per
+``KeyframeConfig`` update given as JSON (``{}``: the map's own settings). ``shares`` relocalizes every ``EVERY``-th
 frame once (no second pass) and prints how much its pose disagrees with its nearest keyframe
 (``KeyframeRefiner.disagreement``), and Table II by that share.
 """
@@ -28,6 +31,7 @@ frame once (no second pass) and prints how much its pose disagrees with its near
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -149,25 +153,39 @@ def held_out(suite_path: Path, drive_path: Path) -> np.ndarray:
     return held_out_frames(split_frames([drive_path], build_conf(load_suite(suite_path), "base", (), None)), 0)
 
 
-def tie(args: argparse.Namespace) -> None:
+def _table2(args: argparse.Namespace, updates: list[tuple[str, dict]]) -> None:
+    """Table II on every ``args.every``-th frame (of the same-run's with ``--held-out``) as ``sbev
+    eval`` computes it, once per labelled ``KeyframeConfig`` update, with the median of the x
+    errors and the share of frames 4 m or more off."""
     bundle, drive, rasters, true_node = load_test(args.bundle, args.drive, args.cache, tuple(args.oracle))
     at = held_out(args.held_out, args.drive)[:: args.every] if args.held_out else np.arange(0, len(drive), args.every)
     truth_rel = se2_relative(bundle.nodes_map[true_node[at]], drive.poses_map[at])
+    for label, update in updates:
+        loc = relocalizing(bundle, update)
+        fine = loc.fine_given_node(true_node[at], loc.encode(rasters[at]), rasters[at])
+        e = fine_errors(fine, truth_rel)
+        off = np.abs(fine[:, 0] - truth_rel[:, 0])
+        print(
+            f"{args.drive.name} {label}: x {e['mae_x_m']:.3f} y {e['mae_y_m']:.3f} "
+            f"theta {e['mae_theta_deg']:.3f}; x median {np.median(off):.3f}, 4 m or more off {np.mean(off >= 4):.3f}",
+            flush=True,
+        )
+
+
+def tie(args: argparse.Namespace) -> None:
+    updates = []
     for share in args.share:
         update = {"relocalize_landmark_tie": share}
         if args.beyond_chance is not None:
             update["relocalize_landmark_beyond_chance"] = args.beyond_chance == "on"
         if args.gap_margin is not None:
             update["relocalize_gap_margin_m"] = None if args.gap_margin == "none" else float(args.gap_margin)
-        loc = relocalizing(bundle, update)
-        fine = loc.fine_given_node(true_node[at], loc.encode(rasters[at]), rasters[at])
-        e = fine_errors(fine, truth_rel)
-        off = np.abs(fine[:, 0] - truth_rel[:, 0])
-        print(
-            f"{args.drive.name} relocalize_landmark_tie {share:g}: x {e['mae_x_m']:.3f} y {e['mae_y_m']:.3f} "
-            f"theta {e['mae_theta_deg']:.3f}; x median {np.median(off):.3f}, 4 m or more off {np.mean(off >= 4):.3f}",
-            flush=True,
-        )
+        updates.append((f"relocalize_landmark_tie {share:g}", update))
+    _table2(args, updates)
+
+
+def config(args: argparse.Namespace) -> None:
+    _table2(args, [(u, json.loads(u)) for u in args.update])
 
 
 def shares(args: argparse.Namespace) -> None:
@@ -203,6 +221,26 @@ def _on_a_drive(sub, name: str) -> argparse.ArgumentParser:
     return p
 
 
+def _table2_parser(sub, name: str) -> argparse.ArgumentParser:
+    """A Table II subcommand (``_table2``): the drive's options, ground truth and the same-run's frames."""
+    p = _on_a_drive(sub, name)
+    p.add_argument(
+        "--oracle",
+        nargs="*",
+        choices=["labels", "depth"],
+        default=[],
+        help="ground truth instead of the camera pipeline (a map built so)",
+    )
+    p.add_argument(
+        "--held-out",
+        type=Path,
+        default=None,
+        metavar="SUITE",
+        help="score the suite's same-run frames (DRIVE its first map drive; every EVERY-th of them)",
+    )
+    return p
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -213,15 +251,8 @@ def main() -> None:
     s.add_argument("bundle", type=Path)
     s.add_argument("files", type=Path, nargs="+")
     _on_a_drive(sub, "window").add_argument("y", type=float, nargs="+")
-    t = _on_a_drive(sub, "tie")
+    t = _table2_parser(sub, "tie")
     t.add_argument("share", type=float, nargs="+")
-    t.add_argument(
-        "--oracle",
-        nargs="*",
-        choices=["labels", "depth"],
-        default=[],
-        help="ground truth instead of the camera pipeline (a map built so)",
-    )
     t.add_argument(
         "--beyond-chance",
         choices=["on", "off"],
@@ -234,16 +265,14 @@ def main() -> None:
         metavar="M|none",
         help="relocalize_gap_margin_m instead of the map's (none: the near step's window for every keyframe)",
     )
-    t.add_argument(
-        "--held-out",
-        type=Path,
-        default=None,
-        metavar="SUITE",
-        help="score the suite's same-run frames (DRIVE its first map drive; every EVERY-th of them)",
+    _table2_parser(sub, "config").add_argument(
+        "update", nargs="+", help="KeyframeConfig fields as JSON, e.g. '{\"relocalize_candidates\": 2}'; {} the map's"
     )
     _on_a_drive(sub, "shares")
     args = ap.parse_args()
-    {"collect": collect, "select": select, "window": window, "tie": tie, "shares": shares}[args.cmd](args)
+    {"collect": collect, "select": select, "window": window, "tie": tie, "config": config, "shares": shares}[args.cmd](
+        args
+    )
 
 
 if __name__ == "__main__":
