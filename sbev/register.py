@@ -274,6 +274,12 @@ class KeyframeConfig(BaseModel):
     cache_size: int = Field(64, ge=0, description="keyframe spectra kept (least recently used go)")
 
     @property
+    def relocalize_near(self) -> tuple[int, float]:
+        """How many nearest keyframes the near step after a relocalization fuses, and its
+        fuse share: ``relocalize_candidates`` and ``relocalize_fuse_share``, or tracking's where None."""
+        return self.relocalize_candidates or self.candidates, self.relocalize_fuse_share or self.fuse_share
+
+    @property
     def prior_window_m(self) -> float:
         """How far along the road a prior's window may reach: ``prior_search_x_m``, never under
         the near step's own ``search.search_x_m``."""
@@ -1092,16 +1098,7 @@ class KeyframeRefiner:
         pose, score = se2_compose(self.poses_map[ids[j]], r.pose_rel), r.score
         # the keyframe that agreed best may stand metres from the vehicle, and alone: the near step
         # fuses the nearest ones (KITTI 00 on one map, Table II x MAE fog 0.44 -> 0.36 m, rain 0.21 -> 0.15)
-        c = self.conf
-        near = self._register(
-            raster[None],
-            pose[None],
-            None,
-            False,
-            registrar,
-            c.relocalize_candidates or c.candidates,
-            c.relocalize_fuse_share or c.fuse_share,
-        )
+        near = self._register(raster[None], pose[None], None, False, registrar, *self.conf.relocalize_near)
         if np.isfinite(near.scores[0]):
             pose, score = near.poses_map[0], float(near.scores[0])
         return pose, score

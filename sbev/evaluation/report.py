@@ -152,8 +152,8 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                     if kf.relocalize_landmark_tie > 0
                     else ""
                 )
-                + f", then the near step from its pose against its {kf.relocalize_candidates or kf.candidates} "
-                f"nearest keyframes (those within {kf.relocalize_fuse_share or kf.fuse_share:g} of the best "
+                + f", then the near step from its pose against its {kf.relocalize_near[0]} "
+                f"nearest keyframes (those within {kf.relocalize_near[1]:g} of the best "
                 "averaged; all of it again with "
                 f"mismatch weight {kf.relocalize_mismatch_weight:g} where that pose "
                 "disagrees with its nearest keyframe on more than "
