@@ -39,7 +39,7 @@ class PhotometricConf(BaseModel):
     # default: from the highway's other lane in fog their S-BEVs register ahead of the truth and
     # the filter follows (both: 11 % of that drive's road labelled static_other, node accuracy
     # 99.0 -> 77.7 %, fused longitudinal 0.17 -> 8.46 m; the class gain alone: 96.6 %, 0.86 m;
-    # README, "Segmenter lighting augmentation").
+    # docs/experiments.md, "Segmenter lighting augmentation").
     surface_p: float = Field(0.0, ge=0.0, le=1.0, description="chance an image's classes get a gain each")
     surface_gain: Range = Field((0.4, 1.8), description="that gain (times a tint per channel in 0.85..1.15)")
     shade_p: float = Field(0.0, ge=0.0, le=1.0)
@@ -137,7 +137,7 @@ class MapBuildConfig(BaseModel):
     # Queries only: the map's S-BEVs keep every pixel (the 0.5 cut on map and queries both localized no
     # better). With queries cut at 0.5 the demo's robot read 92.3 -> 95.7 % and the highway's rain
     # 98.9 -> 99.6 %, KITTI 00 held 99.0 % or more; the regressor fine pose, trained on uncut S-BEVs,
-    # falls with it (README "Query-side stereo"): 0 for a map served with the regressor
+    # falls with it (docs/experiments.md, "Query-side stereo"): 0 for a map served with the regressor
     query_wls_min_confidence: float = Field(
         0.5,
         ge=0.0,

@@ -24,7 +24,7 @@ def resize_nearest(image: np.ndarray, width_px: int, height_px: int) -> np.ndarr
     INTER_NEAREST takes the one under its top-left corner instead: a label image downsampled
     621 -> 320 with it sat a pixel up and left of its image, and the segmenter trained on it saw
     kerbs and markings a pixel lower, nearer, and narrower apart (KITTI 00, the other lane 3.5 m
-    aside registered 0.14 m short of it, the README)."""
+    aside registered 0.14 m short of it, docs/experiments.md)."""
     return cv2.resize(image, (width_px, height_px), interpolation=cv2.INTER_NEAREST_EXACT)
 
 

@@ -5,7 +5,7 @@ A map keeps training frames some metres apart; where the build held frames out (
 split's 20 %) or the mapping vehicle sped up, two keyframes stand twice as far apart, and a
 vehicle half-way between them lay beyond both windows. Its own stretch then agreed less than a
 repeating one elsewhere that it did reach: the highway's same-run frames, held out between
-keyframes 4.8 m apart, were relocalized 2.4-24 m off (Table II x MAE 1.70 m; the README's
+keyframes 4.8 m apart, were relocalized 2.4-24 m off (Table II x MAE 1.70 m; docs/experiments.md's
 "Relocalization reaches across the keyframes' gaps"). numpy only."""
 
 from __future__ import annotations

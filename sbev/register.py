@@ -105,7 +105,7 @@ class KeyframeConfig(BaseModel):
     candidates: int = Field(2, ge=1, le=8, description="nearest keyframes registered against")
     # A relocalization has one frame and no filter to average its noise: each keyframe's own stereo
     # and segmenter errors move its registration a few centimetres its own way, and more keyframes
-    # fused average that out (KITTI 00, Table II; the README's "Relocalization fuses more keyframes").
+    # fused average that out (KITTI 00, Table II; docs/experiments.md's "Relocalization fuses more keyframes").
     # Tracking keeps candidates: the filter averages frames, and each keyframe costs a tracked frame time
     relocalize_candidates: int | None = Field(
         6,
@@ -153,7 +153,7 @@ class KeyframeConfig(BaseModel):
     # Road, terrain and walls agree along a straight road wherever one stands: in snow a keyframe
     # 16 m behind the vehicle outscored those beside it (1323 against 1182 cells) while the
     # along_classes agreed 86 against 355 cells; KITTI 00 on one map, Table II x MAE snow 0.40 ->
-    # 0.16 m, fog 0.32 -> 0.23 m, other lane 0.54 -> 0.34 m with 0.7 and 2 (the README)
+    # 0.16 m, fog 0.32 -> 0.23 m, other lane 0.54 -> 0.34 m with 0.7 and 2 (docs/experiments.md)
     relocalize_along_weight: float = Field(
         2.0,
         ge=0.0,
@@ -164,7 +164,7 @@ class KeyframeConfig(BaseModel):
     # keyframes several stretches agree within a few percent, and how much road each filled, not
     # where the vehicle stands, ranks them. What does not repeat (a bush, a tree, a pole, a sign)
     # says which; few cells, so it breaks near-ties instead of adding to the total (replays of the
-    # shipped suites' maps, Table II x MAE: the README's "Landmarks break relocalization's ties")
+    # shipped suites' maps, Table II x MAE: docs/experiments.md's "Landmarks break relocalization's ties")
     relocalize_landmark_tie: float = Field(
         0.05,
         ge=0.0,
@@ -186,7 +186,7 @@ class KeyframeConfig(BaseModel):
     # A vehicle in the other lane matches a lane aside as well, on another stretch: with the
     # highway's 144 x 480 segmenter and a 0.3 tie, 8 of 227 of its frames took such a keyframe,
     # 3.5 m across and 9-33 m along; with this guard at 1 m, 1 did (Table II y MAE 0.185 -> 0.078 m,
-    # a replay; the README's "A finer segmenter for the highway")
+    # a replay; docs/experiments.md's "A finer segmenter for the highway")
     relocalize_landmark_max_across_m: float = Field(
         1.0,
         ge=0.0,
@@ -198,7 +198,7 @@ class KeyframeConfig(BaseModel):
     # outscored the keyframe where the vehicle stood, whose landmarks agreed in 0-4 cells (the
     # highway on adc1695's map, every 4th frame: 13-27 % of frames 4 m or more off along the road).
     # Off: on the highway suite it took Table II x in the other lane 3.70 -> 3.27 m but in its fog
-    # 3.92 -> 4.05 m, and that fog's node accuracy 98.8 -> 98.6 % (the README's "Landmarks beyond chance")
+    # 3.92 -> 4.05 m, and that fog's node accuracy 98.8 -> 98.6 % (docs/experiments.md's "Landmarks beyond chance")
     relocalize_landmark_beyond_chance: bool = Field(
         False,
         description="relocalize_landmark_tie counts the landmarks' agreement beyond the agreement they would "
@@ -209,16 +209,16 @@ class KeyframeConfig(BaseModel):
         description="what stands in one place along the road (relocalize_landmark_tie): no lane markings, which repeat",
     )
     # the other lane's vehicle stands a lane (3.5 m) aside of every keyframe: within 1 m across it
-    # was registered a metre short (KITTI 00 on one map, other lane Table II y MAE 0.52 -> 0.14 m, the
-    # README); 3.5 m keeps the near step's DFT size on 0.2 m cells (the coarse pass's pad)
+    # was registered a metre short (KITTI 00 on one map, other lane Table II y MAE 0.52 -> 0.14 m,
+    # docs/experiments.md); 3.5 m keeps the near step's DFT size on 0.2 m cells (the coarse pass's pad)
     relocalize_y_m: float = Field(
         3.5, gt=0.0, description="relocalizing, the half-window across each keyframe (the near step keeps search's)"
     )
     # Keyframes stand spacing_m apart but twice that where the build held a frame out (the same-run
     # split) or the mapping vehicle sped up: a vehicle half-way between two lay beyond both windows,
     # and a repeating stretch elsewhere won (the highway's same-run, Table II x MAE 1.70 -> 0.11 m
-    # with 0.3, its new drives' 2.5-3.6 -> 2.4-3.5 m, every 2nd frame; 0.6 reached too far: the
-    # README's "Relocalization reaches across the keyframes' gaps")
+    # with 0.3, its new drives' 2.5-3.6 -> 2.4-3.5 m, every 2nd frame; 0.6 reached too far:
+    # docs/experiments.md's "Relocalization reaches across the keyframes' gaps")
     relocalize_gap_margin_m: float | None = Field(
         0.3,
         ge=0.0,
@@ -231,8 +231,8 @@ class KeyframeConfig(BaseModel):
     # off. Counting them less everywhere cost the other lane what it gained in fog (KITTI 00 on one
     # map, Table II x MAE fog 0.24 -> 0.14 m, other lane 0.13 -> 0.20 m with 0.5; tracking with it,
     # the highway's node accuracy fell 99.1 -> 98.4 %), so only a relocalization that disagrees
-    # widely runs again with it (Table II x MAE fog 0.25 -> 0.14 m, the other lane's unchanged: the
-    # README's KITTI 00 section)
+    # widely runs again with it (Table II x MAE fog 0.25 -> 0.14 m, the other lane's unchanged:
+    # docs/experiments.md's KITTI 00 section)
     relocalize_mismatch_weight: float = Field(
         0.5,
         ge=0.0,
@@ -241,7 +241,7 @@ class KeyframeConfig(BaseModel):
     )
     # the share of the cells the query and its nearest keyframe both fill whose groups differ, at the
     # relocalized pose: KITTI 00 on one map, median 0.14 in morning, 0.16 in the other lane, 0.22 in
-    # fog, 0.25 in snow; frames above 0.3 erred 0.2-1.3 m along (every 6th frame, the README)
+    # fog, 0.25 in snow; frames above 0.3 erred 0.2-1.3 m along (every 6th frame, docs/experiments.md)
     relocalize_disagreement: float = Field(
         0.25,
         gt=0.0,
@@ -948,7 +948,7 @@ class KeyframeRefiner:
             rasters = fill_from_behind(rasters, self.poses_map, spec, fill)
         # "nearest": the near step searches headings against the nearest keyframe alone, the others
         # at its heading (their coarse pass is most of a tracked frame's time: 17 -> 12 ms a frame
-        # on KITTI 00, raw lateral error +3 mm; the README's service section)
+        # on KITTI 00, raw lateral error +3 mm; docs/experiments.md's service section)
         self.coarse = coarse
         # headings reach the node step's window when relocalizing, offsets across relocalize_y_m,
         # and along the road as far as a prior may widen it; each call passes its own window

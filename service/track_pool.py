@@ -3,7 +3,7 @@ processes, each with its own copy of the map's localizer.
 
 Registration is numpy between many small calls, each taking the GIL back: two threads registering
 at once reach about 1.5 times one thread's rate, and under 16 sessions the threaded server answered
-fewer S-BEV frames/s than one thread alone registers (the README's service section). Processes do
+fewer S-BEV frames/s than one thread alone registers (docs/experiments.md's service section). Processes do
 not share a GIL. A step is a pure function of the map, the filter's bytes and the frame's inputs,
 so it crosses the process boundary as bytes and small arrays; sessions, their store and the wire
 stay in the server process.

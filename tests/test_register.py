@@ -159,7 +159,7 @@ def test_a_view_fog_cuts_short_is_placed_along_the_road_by_its_dashes_and_posts(
 def test_a_prior_metres_wide_is_searched_as_wide_along_the_road(seed):
     # a tracker's first frames: the prior is 2 m behind the vehicle and says so (window 2.5 m).
     # Searched within the near step's own 1.5 m it cannot reach the truth; with prior_search_x_m
-    # it does, its dashes placing it (the highway's other lane in fog, the README)
+    # it does, its dashes placing it (the highway's other lane in fog, docs/experiments.md)
     world = highway(seed)
     ref = in_view(world, 40.0)
     rel = np.array([2.0, 0.1, 0.0])

@@ -1,4 +1,4 @@
-"""One stereo session against a real server, its answers' ``timings_ms`` medians (the README's
+"""One stereo session against a real server, its answers' ``timings_ms`` medians (docs/experiments.md's
 "Tracking in worker processes"): ``python docs/bench/track_pool/stereo_session_timings.py
 TRACK_PROCESSES BUNDLE DRIVE``. 31 frames of DRIVE, each sent 0.1 s after the last answer; the
 first five (the start, relocalizing) are left out of the medians."""

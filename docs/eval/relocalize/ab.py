@@ -1,5 +1,5 @@
 """Relocalization settings compared on one map: each drive's tracked replay (as ``sbev eval``'s
-main row, every frame measured) and Table II on every N-th frame (diagnostic behind the README's
+main row, every frame measured) and Table II on every N-th frame (diagnostic behind docs/experiments.md's
 relocalization figures; not part of the package).
 
     python docs/eval/relocalize/ab.py BUNDLE EVERY DRIVE [DRIVE ...] [--cache DIR] [--settings NAME ...]

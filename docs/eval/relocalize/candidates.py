@@ -1,4 +1,4 @@
-"""Table II's relocalization, candidate by candidate (the diagnostic behind the README's
+"""Table II's relocalization, candidate by candidate (the diagnostic behind docs/experiments.md's
 relocalization figures; not part of the package).
 
     python docs/eval/relocalize/candidates.py collect BUNDLE DRIVE EVERY OUT.npy [--relocalize-y M] [--cache DIR]

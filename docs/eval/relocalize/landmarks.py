@@ -1,5 +1,5 @@
 """Table II's x split by what a frame can see that does not repeat along the road, and the least x
-any fine pose can have on this world (the diagnostic behind the README's highway bound; not part
+any fine pose can have on this world (the diagnostic behind docs/experiments.md's highway bound; not part
 of the package).
 
     python docs/eval/relocalize/landmarks.py BUNDLE DRIVE EVERY [--oracle labels depth] [--cache DIR]

@@ -3,7 +3,7 @@
 drive, with the keyframes and the drive's S-BEVs made through the bundle's camera pipeline or with
 ground-truth depth and/or labels. Prints the signed mean error in the true vehicle frame
 (longitudinal, lateral m, heading deg) and the MAE, per oracle: a bias that ground-truth labels
-remove is the segmenter's (diagnostic behind the README's pixel-centre figures; not part of the
+remove is the segmenter's (diagnostic behind docs/experiments.md's pixel-centre figures; not part of the
 package).
 
     python docs/eval/relocalize/pull.py BUNDLE MAP_DRIVE DRIVE EVERY [--oracle none depth labels depth+labels]
