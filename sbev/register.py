@@ -210,9 +210,12 @@ class KeyframeConfig(BaseModel):
     )
     # the other lane's vehicle stands a lane (3.5 m) aside of every keyframe: within 1 m across it
     # was registered a metre short (KITTI 00 on one map, other lane Table II y MAE 0.52 -> 0.14 m,
-    # docs/experiments.md); 3.5 m keeps the near step's DFT size on 0.2 m cells (the coarse pass's pad)
+    # docs/experiments.md). Two lanes aside (7 m) lay beyond the 3.5 m there was: a three-lane urban
+    # road's car two lanes over, Table II y 1.84 -> 0.29 m, theta 4.2 -> 1.1 deg with 7.5 (a replay;
+    # docs/experiments.md's "Lanes further aside"), KITTI 00 and the highway within a few mm. Relocalization
+    # has a registrar of its own, so the tracked frames' DFT stays the size their windows need
     relocalize_y_m: float = Field(
-        3.5, gt=0.0, description="relocalizing, the half-window across each keyframe (the near step keeps search's)"
+        7.5, gt=0.0, description="relocalizing, the half-window across each keyframe (the near step keeps search's)"
     )
     # Keyframes stand spacing_m apart but twice that where the build held a frame out (the same-run
     # split) or the mapping vehicle sped up: a vehicle half-way between two lay beyond both windows,
@@ -270,6 +273,15 @@ class KeyframeConfig(BaseModel):
         "where they are narrower; the bundle's metrics record P",
     )
     max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
+    # A car two lanes aside of the mapping one (7 m) had no keyframe within max_distance_m, and its
+    # tracked frames kept the first step's pose (a three-lane urban road: raw lat / long MAE 1.68 /
+    # 2.45 m, 0.08 / 0.18 with (4, 8)). Wider everywhere, a keyframe metres along the road stood in
+    # where none was near (the highway's other lane, fused longitudinal 0.19 -> 0.21 m with 10 m)
+    beside_m: tuple[float, float] = Field(
+        (4.0, 8.0),
+        description="a keyframe beyond max_distance_m is still a candidate within this far along and across its "
+        "own axes (x, y m: a vehicle lanes aside of the mapping one); (0, 0): none",
+    )
     max_heading_deg: float = Field(30.0, gt=0.0, description="keyframes facing another way are not candidates")
     cache_size: int = Field(64, ge=0, description="keyframe spectra kept (least recently used go)")
 
@@ -950,32 +962,37 @@ class KeyframeRefiner:
         # at its heading (their coarse pass is most of a tracked frame's time: 17 -> 12 ms a frame
         # on KITTI 00, raw lateral error +3 mm; docs/experiments.md's service section)
         self.coarse = coarse
-        # headings reach the node step's window when relocalizing, offsets across relocalize_y_m,
-        # and along the road as far as a prior may widen it; each call passes its own window
+        # headings reach the node step's window when relocalizing, and along the road as far as a
+        # prior may widen it; each call passes its own window. Offsets across reach relocalize_y_m
+        # in relocalization's registrar alone: the DFT's pad grows with the reach (KITTI 00's 108 ->
+        # 120 cells at 7.5 m), and the tracked frames need only the near step's
         near_x, prior_x = conf.search.search_x_m, conf.prior_window_m
         search = conf.search.model_copy(
-            update={
-                "search_x_m": prior_x,
-                "search_deg": max(conf.search.search_deg, relocalize_deg),
-                "search_y_m": max(conf.search.search_y_m, conf.relocalize_y_m),
-            }
+            update={"search_x_m": prior_x, "search_deg": max(conf.search.search_deg, relocalize_deg)}
         )
+        wide = search.model_copy(update={"search_y_m": max(conf.search.search_y_m, conf.relocalize_y_m)})
         self._near_window = (near_x, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
         self._prior_cap = (prior_x, *self._near_window[1:])  # a prior's window may reach this far
         # along the road each keyframe reaches its own way (relocalize_windows); across and in heading alike
-        self._relocalize_y_heading = (search.search_y_m, float(np.deg2rad(relocalize_deg)))
+        self._relocalize_y_heading = (wide.search_y_m, float(np.deg2rad(relocalize_deg)))
         self._relocalize_x_m = relocalize_reach_m(
             self.poses_map, near_x, prior_x, conf.relocalize_gap_margin_m, float(np.deg2rad(conf.max_heading_deg))
         )
         self._registrar = Registrar(rasters, spec, class_names, search, cache_size=conf.cache_size)
+        # relocalization's, the tracked frames' where its reach across is theirs
+        self._relocalizer = (
+            Registrar(rasters, spec, class_names, wide, cache_size=conf.cache_size)
+            if wide != search
+            else self._registrar
+        )
         self._landmark_bits = (
             self._registrar.bits_of(conf.landmark_classes, "landmark_classes") if conf.relocalize_landmark_tie else None
         )
         # the second relocalization's (relocalize_disagreement); None where it would be the same
-        robust = search.model_copy(update={"mismatch_weight": conf.relocalize_mismatch_weight})
+        robust = wide.model_copy(update={"mismatch_weight": conf.relocalize_mismatch_weight})
         self._robust = (
             Registrar(rasters, spec, class_names, robust, cache_size=conf.cache_size)
-            if robust != search and conf.relocalize_disagreement < 1.0
+            if robust != wide and conf.relocalize_disagreement < 1.0
             else None
         )
 
@@ -983,14 +1000,17 @@ class KeyframeRefiner:
         """Ids of the ``count`` (default ``candidates``) candidate keyframes for a vehicle at
         ``pose_map``, nearest first (with ``behind_first``, those behind it first)."""
         c = self.conf
-        dist = np.hypot(*(self.poses_map[:, :2] - pose_map[:2]).T)
-        turn = np.abs(angle_diff(self.poses_map[:, 2], pose_map[2]))
-        ok = np.nonzero((dist <= c.max_distance_m) & (turn <= np.deg2rad(c.max_heading_deg)))[0]
+        kf = self.poses_map
+        dist = np.hypot(*(kf[:, :2] - pose_map[:2]).T)
+        turn = np.abs(angle_diff(kf[:, 2], pose_map[2]))
+        # the vehicle in each keyframe's frame: ahead of it along x, aside along y
+        ahead_m = np.cos(kf[:, 2]) * (pose_map[0] - kf[:, 0]) + np.sin(kf[:, 2]) * (pose_map[1] - kf[:, 1])
+        aside_m = np.cos(kf[:, 2]) * (pose_map[1] - kf[:, 1]) - np.sin(kf[:, 2]) * (pose_map[0] - kf[:, 0])
+        beside = (np.abs(ahead_m) <= c.beside_m[0]) & (np.abs(aside_m) <= c.beside_m[1])
+        ok = np.nonzero(((dist <= c.max_distance_m) | beside) & (turn <= np.deg2rad(c.max_heading_deg)))[0]
         rank = dist[ok]
         if c.behind_first:
-            kf = self.poses_map[ok]
-            ahead_m = np.cos(kf[:, 2]) * (pose_map[0] - kf[:, 0]) + np.sin(kf[:, 2]) * (pose_map[1] - kf[:, 1])
-            rank = rank + np.where(ahead_m >= 0.0, 0.0, 2.0 * c.max_distance_m)  # the vehicle ahead of it first
+            rank = rank + np.where(ahead_m[ok] >= 0.0, 0.0, 2.0 * c.max_distance_m)  # the vehicle ahead of it first
         return ok[np.argsort(rank, kind="stable")[: count or c.candidates]]
 
     def register(
@@ -1071,7 +1091,7 @@ class KeyframeRefiner:
         if not len(ids):
             return np.full(3, np.nan), float("nan")
         ids = np.asarray(ids)
-        pose, score = self._relocalize(raster, ids, self._registrar)
+        pose, score = self._relocalize(raster, ids, self._relocalizer)
         if self._robust is not None and self.disagreement(raster, pose) > self.conf.relocalize_disagreement:
             pose, score = self._relocalize(raster, ids, self._robust)
         return pose, score

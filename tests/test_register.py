@@ -638,15 +638,17 @@ def test_landmarks_count_beyond_what_chance_gives():
     assert relocalized(True) == 0  # 8 against 8 less the 3.8 any query's bushes would find there
 
 
-def test_relocalization_reaches_a_vehicle_a_lane_aside_of_the_keyframes():
-    # the map's vehicle drove one lane, the query's the next, 3 m across: beyond the near step's
-    # window across a keyframe (0.5 m here, run after relocalizing too), within relocalize_y_m's
+@pytest.mark.parametrize("aside_m", [3.0, 7.0])
+def test_relocalization_reaches_a_vehicle_lanes_aside_of_the_keyframes(aside_m):
+    # the map's vehicle drove one lane, the query's the next (3 m across) or the one after (7 m):
+    # beyond the near step's window across a keyframe (0.5 m here, run after relocalizing too),
+    # within relocalize_y_m's
     near = RegisterConfig(search_x_m=1.5, search_y_m=0.5, search_deg=1.5)
     ref = street(11)
     along = np.array([[3.0 * k, 0.0, 0.0] for k in range(3)])
     rasters = np.stack([seen_from(ref, p) for p in along])
     poses_map = np.array([se2_compose(np.array([-5.0, 1.0, -0.3]), p) for p in along])
-    truth_rel = np.array([3.4, 3.0, np.deg2rad(1.0)])  # in keyframe 0's frame
+    truth_rel = np.array([3.4, aside_m, np.deg2rad(1.0)])  # in keyframe 0's frame
     truth = se2_compose(poses_map[0], truth_rel)
     query = seen_from(ref, truth_rel)
 
@@ -656,9 +658,23 @@ def test_relocalization_reaches_a_vehicle_a_lane_aside_of_the_keyframes():
         )[0]
         return float(np.hypot(*(pose[:2] - truth[:2])))
 
-    assert KeyframeConfig().relocalize_y_m >= 3.0
+    assert KeyframeConfig().relocalize_y_m >= 7.0
     assert error_m(KeyframeConfig(search=near)) < 0.3
-    assert error_m(KeyframeConfig(search=near, relocalize_y_m=0.5)) > 0.5
+    assert error_m(KeyframeConfig(search=near, relocalize_y_m=aside_m - 2.0)) > 0.5
+
+
+def test_tracking_takes_the_keyframes_beside_a_vehicle_lanes_aside_but_none_far_along():
+    # keyframes every 2 m along one lane; a vehicle two lanes over (7 m across) has none within
+    # max_distance_m, but those beside it are still the map's view of where it stands
+    poses_map = np.array([[2.0 * k, 0.0, 0.0] for k in range(10)])
+    rasters = np.stack([street(k) for k in range(10)])
+    refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig())
+    assert list(refiner.near(np.array([8.3, 7.0, 0.0]))) == [4, 5]
+    assert list(refiner.near(np.array([8.3, -7.5, 0.05]))) == [4, 5]
+    assert not len(refiner.near(np.array([25.0, 0.0, 0.0])))  # 7 m past the last keyframe, along the road
+    assert not len(refiner.near(np.array([8.3, 9.0, 0.0])))  # beyond beside_m across
+    off = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig(beside_m=(0.0, 0.0)))
+    assert not len(off.near(np.array([8.3, 7.0, 0.0])))
 
 
 def test_relocalization_reaches_a_vehicle_half_way_across_a_gap_between_keyframes():

@@ -84,7 +84,7 @@ def collect(args: argparse.Namespace) -> None:
         update["relocalize_y_m"] = args.relocalize_y
     loc = relocalizing(bundle, update)
     refiner = loc.refiner
-    registrar = refiner._registrar
+    registrar = refiner._relocalizer
     truth = drive.poses_map
     rows = []
     for f in range(0, len(drive), args.every):
