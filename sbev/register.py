@@ -272,7 +272,9 @@ class KeyframeConfig(BaseModel):
         "prior_search_x_m and search.along_window_m to P / 4 (P to the half metre, at most relocalize_y_m) "
         "where they are narrower; the bundle's metrics record P",
     )
-    max_distance_m: float = Field(6.0, gt=0.0, description="no keyframe this near: the first step's pose stands")
+    max_distance_m: float = Field(
+        6.0, gt=0.0, description="no keyframe this near (nor beside_m): the first step's pose stands"
+    )
     # A car two lanes aside of the mapping one (7 m) had no keyframe within max_distance_m, and its
     # tracked frames kept the first step's pose (a three-lane urban road: raw lat / long MAE 1.68 /
     # 2.45 m, 0.08 / 0.18 with (4, 8)). Wider everywhere, a keyframe metres along the road stood in
@@ -998,7 +1000,8 @@ class KeyframeRefiner:
 
     def near(self, pose_map: np.ndarray, count: int | None = None) -> np.ndarray:
         """Ids of the ``count`` (default ``candidates``) candidate keyframes for a vehicle at
-        ``pose_map``, nearest first (with ``behind_first``, those behind it first)."""
+        ``pose_map``: facing within ``max_heading_deg`` of it, within ``max_distance_m`` or
+        ``beside_m``; nearest first (with ``behind_first``, those behind it first)."""
         c = self.conf
         kf = self.poses_map
         dist = np.hypot(*(kf[:, :2] - pose_map[:2]).T)
