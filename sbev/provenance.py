@@ -66,8 +66,34 @@ def git_commit(root: Path | None = None) -> str | None:
     return f"{head}-dirty" if dirty else head or None
 
 
-def software() -> dict[str, str | int | None]:
-    """sbev's version and commit, python, the machine's architecture and CPU count, and the
+# the vector extensions whose presence picks the kernels numpy, OpenCV, onnxruntime and torch run
+_SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "amx_tile")
+
+
+def cpu() -> dict[str, str | list[str]]:
+    """The CPU's model name and which of ``_SIMD_FLAGS`` it has (from Linux's /proc/cpuinfo;
+    elsewhere ``platform.processor()`` and no flags). Timings are the CPU's; so, by the kernels
+    it picks, are some float results."""
+    return cpu_from_cpuinfo(Path("/proc/cpuinfo"))
+
+
+def cpu_from_cpuinfo(path: Path) -> dict[str, str | list[str]]:
+    model, flags = "", set()
+    try:
+        for line in path.read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key == "model name" and not model:
+                model = value.strip()
+            elif key == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    return {"model": model or platform.processor() or "unknown", "simd": [f for f in _SIMD_FLAGS if f in flags]}
+
+
+def software() -> dict[str, str | int | None | dict]:
+    """sbev's version and commit, python, the machine's architecture, CPU count and CPU, and the
     versions of the numerical packages."""
     return {
         "sbev": sbev.__version__,
@@ -75,5 +101,6 @@ def software() -> dict[str, str | int | None]:
         "python": platform.python_version(),
         "machine": platform.machine(),
         "cpu_count": os.cpu_count(),
+        "cpu": cpu(),
         **{name: package_version(name) for name in _DISTRIBUTIONS},
     }

@@ -92,6 +92,7 @@ def test_tiny_suite_end_to_end(tiny_eval):
     assert r.stdout.count("| fog |") == 1  # the summary table
     # what software made the report, the map it used and the drives (sbev.provenance)
     assert results["config"]["software"]["numpy"] == np.__version__
+    assert f"on {results['config']['software']['cpu_count']} CPUs (" in report  # whose time the report's is
     assert results["config"]["map_software"] == results["config"]["software"]  # built in this run
     drive = json.loads((Path(results["config"]["drives"]["fog"]) / "sim.json").read_text())
     assert drive["software"]["opencv"] == results["config"]["software"]["opencv"]

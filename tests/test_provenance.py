@@ -24,6 +24,21 @@ def test_software_names_the_installed_versions():
     assert got["cpu_count"] >= 1 and got["python"].count(".") == 2
 
 
+def test_the_cpu_is_named_with_the_vector_extensions_that_pick_kernels(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text(
+        "processor\t: 0\nmodel name\t: AMD EPYC 9654\nflags\t\t: fpu sse4_2 avx avx2 fma avx512f\n\n"
+        "processor\t: 1\nmodel name\t: AMD EPYC 9654\nflags\t\t: fpu\n"
+    )
+    assert provenance.cpu_from_cpuinfo(info) == {
+        "model": "AMD EPYC 9654",
+        "simd": ["sse4_2", "avx", "avx2", "fma", "avx512f"],
+    }
+    missing = provenance.cpu_from_cpuinfo(tmp_path / "none")  # not Linux: named by the platform, no flags
+    assert missing["simd"] == [] and missing["model"]
+    assert provenance.software()["cpu"]["model"]
+
+
 def test_a_missing_package_is_said_to_be_missing(monkeypatch):
     monkeypatch.setitem(provenance._DISTRIBUTIONS, "nothing", ("no-such-distribution-sbev",))
     assert provenance.package_version("nothing") == provenance.NOT_INSTALLED

@@ -673,6 +673,7 @@ def test_tracking_takes_the_keyframes_beside_a_vehicle_lanes_aside_but_none_far_
     assert list(refiner.near(np.array([8.3, -7.5, 0.05]))) == [4, 5]
     assert not len(refiner.near(np.array([25.0, 0.0, 0.0])))  # 7 m past the last keyframe, along the road
     assert not len(refiner.near(np.array([8.3, 9.0, 0.0])))  # beyond beside_m across
+    assert not len(refiner.near(np.array([np.nan, 0.0, 0.0])))  # no guess (a robot's lost frame)
     off = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, KeyframeConfig(beside_m=(0.0, 0.0)))
     assert not len(off.near(np.array([8.3, 7.0, 0.0])))
 

@@ -118,7 +118,8 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
         f"World `{suite.world.route}` seed {suite.world.seed}, rig {suite.rig} ({suite.resolution}), preset "
         f"`{suite.preset}`; map of {cfg['map_nodes']} nodes from {cfg['map_frames']} frames. Every frame went "
         "through SGBM+WLS depth and the map's segmenter (oracle rows say otherwise). Retrieval "
-        f"`vote_k={suite.track.vote_k}`, `gated={suite.track.gated}`. Time: {cfg['timings_s']['total_s']:.0f} s.",
+        f"`vote_k={suite.track.vote_k}`, `gated={suite.track.gated}`. Time: {cfg['timings_s']['total_s']:.0f} s "
+        f"on {cfg['software']['cpu_count']} CPUs ({cfg['software']['cpu']['model']}).",
         "",
         f"Fine pose: `{bundle.manifest.fine_pose.method}`"
         + (
