@@ -70,17 +70,13 @@ def git_commit(root: Path | None = None) -> str | None:
 _SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "amx_tile")
 
 
-def cpu() -> dict[str, str | list[str]]:
+def cpu(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, str | list[str]]:
     """The CPU's model name and which of ``_SIMD_FLAGS`` it has (from Linux's /proc/cpuinfo;
     elsewhere ``platform.processor()`` and no flags). Timings are the CPU's; so, by the kernels
     it picks, are some float results."""
-    return cpu_from_cpuinfo(Path("/proc/cpuinfo"))
-
-
-def cpu_from_cpuinfo(path: Path) -> dict[str, str | list[str]]:
     model, flags = "", set()
     try:
-        for line in path.read_text().splitlines():
+        for line in cpuinfo.read_text().splitlines():
             key, _, value = line.partition(":")
             key = key.strip()
             if key == "model name" and not model:

@@ -30,11 +30,11 @@ def test_the_cpu_is_named_with_the_vector_extensions_that_pick_kernels(tmp_path)
         "processor\t: 0\nmodel name\t: AMD EPYC 9654\nflags\t\t: fpu sse4_2 avx avx2 fma avx512f\n\n"
         "processor\t: 1\nmodel name\t: AMD EPYC 9654\nflags\t\t: fpu\n"
     )
-    assert provenance.cpu_from_cpuinfo(info) == {
+    assert provenance.cpu(info) == {
         "model": "AMD EPYC 9654",
         "simd": ["sse4_2", "avx", "avx2", "fma", "avx512f"],
     }
-    missing = provenance.cpu_from_cpuinfo(tmp_path / "none")  # not Linux: named by the platform, no flags
+    missing = provenance.cpu(tmp_path / "none")  # not Linux: named by the platform, no flags
     assert missing["simd"] == [] and missing["model"]
     assert provenance.software()["cpu"]["model"]
 
