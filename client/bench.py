@@ -11,7 +11,6 @@ CPU time stays small.
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 import threading
 import time
@@ -211,11 +210,7 @@ def bench_service(
         finally:
             server.stop()
     return {
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "server_cpu_workers": workers,
-            "server_track_processes": track_processes,
-        },
+        "server": {"cpu_workers": workers, "track_processes": track_processes},
         "bundle": str(bundle),
         "drive": str(drive_path),
         "drive_looped": {"sbev": sbev_looped, "stereo": stereo_looped},

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -121,7 +120,6 @@ def bench_localize(
     from sbev.evaluation.metrics import end_to_end, node_accuracy
     from sbev.evaluation.replay import replay
     from sbev.localizer import Localizer
-    from sbev.provenance import software
     from sbev.tracking import TrackConfig
 
     bundle = load_bundle(map_path)
@@ -142,8 +140,6 @@ def bench_localize(
         "ms_node_step": _stats_ms(run.ms[measured & ~run.direct]),
         "camera_ms_per_frame": camera_ms,
         "note": "one thread, S-BEVs made beforehand; ms: track_step (filter, encoder, search, registration)",
-        "machine": {"cpu_count": os.cpu_count()},
-        "software": software(),
     }
     if drive.poses_map is not None:
         out["node_accuracy"] = node_accuracy(run.node, loc.topo.assign(drive.poses_map).node)

@@ -47,6 +47,7 @@ def test_bench_commands_write_json(tmp_path):
     sbev("bench", "bev", "--json", tmp_path / "bev.json", "--frames", "3")
     bev = json.loads((tmp_path / "bev.json").read_text())
     assert bev["ms_per_frame"] > 0 and bev["points_per_frame"] > 10000 and bev["image_wh"] == [1242, 375]
+    assert bev["software"]["cpu_count"] >= 1 and "model" in bev["software"]["cpu"]  # whose milliseconds
     sbev("bench", "stereo", "--json", tmp_path / "stereo.json", "--repeats", "1")
     st = json.loads((tmp_path / "stereo.json").read_text())
     assert set(st) >= {
@@ -142,6 +143,7 @@ def test_bench_localize_times_each_step_with_the_accuracy_it_bought(tiny_bundle,
         assert got["ms_direct"]["frames"] > frames // 2  # its own mapping drive: tracked once started
         assert got["ms_direct"]["frames"] + got["ms_node_step"]["frames"] <= frames
         assert got["node_accuracy"] > 0.8 and got["fused_mae_lat_m"] < 1.0
+        assert "simd" in got["software"]["cpu"] and "machine" not in got  # the CPU named once
 
 
 def test_localize_refuses_an_unknown_fine_pose_before_any_work(tiny_bundle, tiny_drive, tmp_path):

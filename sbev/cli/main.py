@@ -101,6 +101,15 @@ def map_segeval_cmd(
     run_segeval(bundle, drives, every, json_path)
 
 
+def _write_bench(json_path: Path, result: dict) -> None:
+    """Every benchmark's JSON names the software and the CPU it measured: the same code reads
+    differently on another machine."""
+    from sbev.io import atomic_write_json
+    from sbev.provenance import software
+
+    atomic_write_json(json_path, {**result, "software": software()})
+
+
 @bench_app.command("stereo")
 def bench_stereo_cmd(
     json_path: Annotated[Path, typer.Option("--json", help="where to write the figures")],
@@ -108,10 +117,9 @@ def bench_stereo_cmd(
 ) -> None:
     """SGBM and SGBM+WLS on the Middlebury 2014 Motorcycle pair, and their speed."""
     from sbev.bench import bench_stereo
-    from sbev.io import atomic_write_json
 
     result = bench_stereo(repeats=repeats)
-    atomic_write_json(json_path, result)
+    _write_bench(json_path, result)
     typer.echo(
         f"bad2 sgbm {result['bad2_sgbm']:.4f}  default {result['bad2_default']:.4f}  "
         f"epe {result['epe_default_px']:.3f} px  density {result['density_default']:.3f}  "
@@ -126,10 +134,9 @@ def bench_bev_cmd(
 ) -> None:
     """Projection, rasterization and 5-frame accumulation of a KITTI-size frame."""
     from sbev.bench import bench_bev
-    from sbev.io import atomic_write_json
 
     result = bench_bev(frames=frames)
-    atomic_write_json(json_path, result)
+    _write_bench(json_path, result)
     typer.echo(
         f"{result['ms_per_frame']:.2f} ms per frame median, {result['ms_per_frame_p90']:.2f} ms p90 "
         f"({result['points_per_frame']} points) -> {json_path}"
@@ -148,12 +155,11 @@ def bench_localize_cmd(
     """Server time of one session's S-BEV frames, by step (direct or node step), with the accuracy."""
     from sbev.bench import bench_localize
     from sbev.evaluation.cache import default_cache_dir
-    from sbev.io import atomic_write_json
     from sbev.localizer import LocalizerOptions
 
     options = LocalizerOptions.from_flags(keyframe_coarse=keyframe_coarse, keyframe_fill=keyframe_fill)
     result = bench_localize(map_path, drive, cache or default_cache_dir(), options)
-    atomic_write_json(json_path, result)
+    _write_bench(json_path, result)
     acc = result.get("node_accuracy")
     p50 = {k: "-" if result[k]["p50"] is None else f"{result[k]['p50']:.1f} ms" for k in ("ms_direct", "ms_node_step")}
     typer.echo(
@@ -188,7 +194,6 @@ def bench_service_cmd(
 ) -> None:
     """A real server driven by concurrent sessions over HTTP and gRPC: frames/s, p50/p99 latency."""
     from client.bench import bench_service
-    from sbev.io import atomic_write_json
 
     if map_path is None or drive is None:
         from sbev.cli.demo import bench_drive, demo_map
@@ -199,7 +204,7 @@ def bench_service_cmd(
     result = bench_service(
         map_path, drive, sessions, frames, stereo_frames=stereo_frames, track_processes=track_processes
     )
-    atomic_write_json(json_path, result)
+    _write_bench(json_path, result)
     for r in result["scenarios"]:
         pace = f"at {r['rate_hz_per_session']:.0f} Hz" if r["rate_hz_per_session"] else "saturated"
         typer.echo(
@@ -294,11 +299,10 @@ def bench_sim_cmd(
     frames: Annotated[int, typer.Option(min=2)] = 20,
 ) -> None:
     """Rendering speed per rig and resolution (frames written), and with two workers."""
-    from sbev.io import atomic_write_json
     from sbev.sim.bench import bench_sim
 
     result = bench_sim(frames)
-    atomic_write_json(json_path, result)
+    _write_bench(json_path, result)
     shown = {k: v for k, v in result.items() if k.endswith("fps") or k.startswith("stereo")}
     typer.echo(" ".join(f"{k} {v:.3g}" for k, v in shown.items()) + f" -> {json_path}")
 
