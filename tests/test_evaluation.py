@@ -325,3 +325,23 @@ def test_a_suite_can_test_another_rig_and_teach_the_segmenter_its_view(tmp_path)
     assert shortfalls(s, {"tests": {"robot-rain": {**row, "rig": "robot"}}, "baselines": {}}) == []  # 95 %
     (line,) = shortfalls(s, {"tests": {"car-rain": {**row, "rig": "car"}}, "baselines": {}})
     assert "target 99%" in line
+
+
+def test_the_route_plot_is_drawn_at_the_tests_scale_not_the_maps(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from sbev.evaluation import plots
+
+    truth = np.stack([np.full(51, 100.0), np.arange(51.0), np.full(51, np.pi / 2)], axis=1)  # 50 m north
+    raw = truth + [3.0, 0.0, 0.0]
+    raw[::10] = np.nan  # frames with no measurement are not drawn and do not widen the view
+    nodes = np.stack(np.meshgrid(np.arange(-300.0, 301, 20), [0.0, 400.0]), axis=-1).reshape(-1, 2)
+    run = SimpleNamespace(scored=np.arange(51), truth_map=truth, replay=SimpleNamespace(pose_raw=raw, pose_fused=truth))
+    drawn = {}
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path: drawn.update(fig=fig, path=path))
+    plots.plot_route(tmp_path / "r.png", run, nodes, "t")
+    view = np.array([drawn["fig"].axes[0].get_xlim(), drawn["fig"].axes[0].get_ylim()])
+    assert view[0, 0] <= 100.0 - 5.0 and view[0, 1] >= 103.0 + 5.0  # truth and estimates, with a margin
+    assert view[1, 0] <= -5.0 and view[1, 1] >= 55.0
+    assert view[0, 1] - view[0, 0] < 100.0 and view[1, 1] - view[1, 0] < 100.0  # not the 600 x 400 m map
+    np.testing.assert_allclose(plots.route_view(np.array([[0.0, 0.0], [np.nan, 5.0]])), [[-5, 5], [-5, 5]])
