@@ -94,6 +94,7 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
     latencies: list[list[float]] = [[] for _ in range(sessions)]
     server_ms: list[list[float]] = [[] for _ in range(sessions)]
     accepted: list[list[bool]] = [[] for _ in range(sessions)]
+    direct: list[list[bool]] = [[] for _ in range(sessions)]
     errors: list[str] = []
     barrier = threading.Barrier(sessions + 1)
 
@@ -119,6 +120,7 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
                 latencies[k].append((time.perf_counter() - t) * 1e3)
                 server_ms[k].append(est.timings_ms.get("total", float("nan")))
                 accepted[k].append(est.measurement is not None and est.measurement.accepted)
+                direct[k].append(est.measurement is not None and est.measurement.direct)
                 bar.update(1)
             if protocol == "grpc":
                 stream.close()
@@ -141,6 +143,7 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
     lat = np.concatenate([np.array(x) for x in latencies]) if any(latencies) else np.zeros(0)
     srv = np.concatenate([np.array(x) for x in server_ms]) if any(server_ms) else np.zeros(0)
     acc = np.concatenate([np.array(x, bool) for x in accepted]) if any(accepted) else np.zeros(0, bool)
+    dire = np.concatenate([np.array(x, bool) for x in direct]) if any(direct) else np.zeros(0, bool)
     return {
         "protocol": protocol,
         "sessions": sessions,
@@ -153,6 +156,9 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
         # frames whose S-BEV measurement the session's filter accepted: low says the sessions are
         # lost (a drive of another world, say), and the figures are those of lost sessions
         "accepted_share": float(acc.mean()) if len(acc) else None,
+        # frames registered straight from a confident filter's prediction (a tracked vehicle's
+        # frame); the rest relocalized (a session's first frames, a lost filter), several times dearer
+        "direct_share": float(dire.mean()) if len(dire) else None,
         "errors": errors,
     }
 

@@ -89,3 +89,26 @@ def test_the_service_benchmark_sends_a_drive_as_its_vehicle_does(tiny_drive, tin
     t = np.array([f.timestamp_s for f in frames])
     assert looped and np.all(np.diff(t) > 0)
     assert all(f.gnss_xy_m is None for f in frames[40:])  # no fixes of the place it left
+
+
+def test_the_service_benchmark_counts_the_frames_a_tracked_session_registers_directly(
+    tiny_drive, tiny_bundle, tiny_sbevs, tmp_path
+):
+    from tqdm import tqdm
+
+    from client.bench import _frames, _scenario
+    from sbev.datasets import open_drive
+    from tests.servers import start_server
+
+    frames, _ = _frames(open_drive(tiny_drive), 25, tiny_sbevs)
+    srv = start_server(tiny_bundle, tmp_path, env={"SBEV_MAX_FPS": "1000", "SBEV_TRACK_PROCESSES": "1"})
+    try:
+        with tqdm(disable=True) as bar:
+            rows = [_scenario(srv.http_url, srv.grpc_target, p, 2, frames, None, bar, None) for p in ("http", "grpc")]
+    finally:
+        assert srv.stop() == 0, srv.log.read_text()[-3000:]
+    for row in rows:
+        assert row["errors"] == [] and row["frames"] == 2 * 24  # the first frame of each is the warm-up
+        assert row["accepted_share"] > 0.5  # a drive of the map's world, tracked
+        # the first frames relocalize, the rest follow the filter's prediction
+        assert 0.5 < row["direct_share"] < 1.0, row

@@ -212,8 +212,8 @@ def bench_service_cmd(
             f"{pace:10s} "
             f"{r['frames_per_s'] or 0:7.1f} frames/s  "
             f"p50 {r['latency_ms_p50'] or 0:7.1f} ms  p99 {r['latency_ms_p99'] or 0:7.1f} ms  "
-            f"server p50 {r['server_ms_p50'] or 0:6.1f} ms  accepted {100 * (r['accepted_share'] or 0):3.0f} %"
-            + (f"  ERRORS {r['errors'][:1]}" if r["errors"] else "")
+            f"server p50 {r['server_ms_p50'] or 0:6.1f} ms  accepted {100 * (r['accepted_share'] or 0):3.0f} %  "
+            f"direct {100 * (r['direct_share'] or 0):3.0f} %" + (f"  ERRORS {r['errors'][:1]}" if r["errors"] else "")
         )
     if any(r["accepted_share"] is not None and r["accepted_share"] < 0.5 for r in result["scenarios"]):
         typer.echo("warning: the filter accepted under half the measurements: is --drive of the map's world?")
