@@ -167,7 +167,7 @@ def bench_service(
     bundle: Path,
     drive_path: Path,
     sessions: int = 16,
-    sbev_frames: int = 60,
+    sbev_frames: int = 300,
     stereo_sessions: tuple[int, ...] = (1, 2),
     stereo_frames: int = 30,
     workers: int | None = None,

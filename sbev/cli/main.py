@@ -185,7 +185,14 @@ def bench_service_cmd(
         ),
     ] = None,
     sessions: Annotated[int, typer.Option(min=1, help="concurrent S-BEV sessions")] = 16,
-    frames: Annotated[int, typer.Option(min=2, help="S-BEV frames per session")] = 60,
+    frames: Annotated[
+        int,
+        typer.Option(
+            min=2,
+            help="S-BEV frames per session (30 s at 10 Hz: its first frames relocalize, which a vehicle does "
+            "once a trip, and a short run weighs them more)",
+        ),
+    ] = 300,
     stereo_frames: Annotated[int, typer.Option(min=2, help="stereo frames per session")] = 30,
     track_processes: Annotated[
         int | None,
