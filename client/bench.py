@@ -88,6 +88,11 @@ class _RawFramePoster:
         return Estimate.from_json(json.loads(data))
 
 
+def _joined(per_session: list[list], dtype) -> np.ndarray:
+    """The sessions' values in one array (empty when no session recorded any)."""
+    return np.concatenate([np.array(x, dtype) for x in per_session]) if any(per_session) else np.zeros(0, dtype)
+
+
 def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_hz: float | None) -> dict:
     """``rate_hz`` None: each session sends as fast as answers come (saturation); else at that rate
     (a camera's), the next frame on its slot or at once when late."""
@@ -140,10 +145,8 @@ def _scenario(http_url, grpc_target, protocol, sessions, frames, rig, bar, rate_
     for th in threads:
         th.join()
     wall = time.perf_counter() - t0
-    lat = np.concatenate([np.array(x) for x in latencies]) if any(latencies) else np.zeros(0)
-    srv = np.concatenate([np.array(x) for x in server_ms]) if any(server_ms) else np.zeros(0)
-    acc = np.concatenate([np.array(x, bool) for x in accepted]) if any(accepted) else np.zeros(0, bool)
-    dire = np.concatenate([np.array(x, bool) for x in direct]) if any(direct) else np.zeros(0, bool)
+    lat, srv = _joined(latencies, float), _joined(server_ms, float)
+    acc, dire = _joined(accepted, bool), _joined(direct, bool)
     return {
         "protocol": protocol,
         "sessions": sessions,
