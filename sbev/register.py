@@ -217,6 +217,17 @@ class KeyframeConfig(BaseModel):
     relocalize_y_m: float = Field(
         7.5, gt=0.0, description="relocalizing, the half-window across each keyframe (the near step keeps search's)"
     )
+    # A relocalization has one frame and no filter to average its heading: refined at three headings
+    # 0.75 deg apart instead of 0.5 its parabola spans more of the agreement's peak (KITTI 00 on one
+    # map, Table II heading MAE fell in all nine tests, sunset 0.209 -> 0.188 deg, other lane 0.217 ->
+    # 0.211). The tracked frames keep search's: their climbs step by it, and 0.75 cost them 43 % of
+    # their time (docs/experiments.md's "A coarser fine heading step in the near step")
+    relocalize_fine_step_deg: float | None = Field(
+        0.75,
+        gt=0.0,
+        description="relocalizing, the fine heading step of its registrations (the node's keyframes and the near "
+        "step after them); None: search.fine_step_deg",
+    )
     # Keyframes stand spacing_m apart but twice that where the build held a frame out (the same-run
     # split) or the mapping vehicle sped up: a vehicle half-way between two lay beyond both windows,
     # and a repeating stretch elsewhere won (the highway's same-run, Table II x MAE 1.70 -> 0.11 m
@@ -967,12 +978,18 @@ class KeyframeRefiner:
         # headings reach the node step's window when relocalizing, and along the road as far as a
         # prior may widen it; each call passes its own window. Offsets across reach relocalize_y_m
         # in relocalization's registrar alone: the DFT's pad grows with the reach (KITTI 00's 108 ->
-        # 120 cells at 7.5 m), and the tracked frames need only the near step's
+        # 120 cells at 7.5 m), and the tracked frames need only the near step's. Its fine heading
+        # step is its own too (relocalize_fine_step_deg)
         near_x, prior_x = conf.search.search_x_m, conf.prior_window_m
         search = conf.search.model_copy(
             update={"search_x_m": prior_x, "search_deg": max(conf.search.search_deg, relocalize_deg)}
         )
-        wide = search.model_copy(update={"search_y_m": max(conf.search.search_y_m, conf.relocalize_y_m)})
+        wide = search.model_copy(
+            update={
+                "search_y_m": max(conf.search.search_y_m, conf.relocalize_y_m),
+                "fine_step_deg": conf.relocalize_fine_step_deg or conf.search.fine_step_deg,
+            }
+        )
         self._near_window = (near_x, conf.search.search_y_m, float(np.deg2rad(conf.search.search_deg)))
         self._prior_cap = (prior_x, *self._near_window[1:])  # a prior's window may reach this far
         # along the road each keyframe reaches its own way (relocalize_windows); across and in heading alike

@@ -312,6 +312,32 @@ def test_relocalization_fuses_its_own_count_of_keyframes_and_tracking_keeps_cand
     assert KeyframeConfig().relocalize_candidates > KeyframeConfig().candidates
 
 
+def test_relocalization_refines_headings_at_its_own_step_and_tracking_at_the_near_steps(monkeypatch):
+    ref = street(13)
+    poses_map = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    rasters = np.stack([ref, seen_from(ref, poses_map[1])])
+    truth = np.array([1.0, 0.1, np.deg2rad(1.2)])
+    query = seen_from(ref, truth)
+    steps, real = [], Registrar.register_close
+
+    def spy(self, *args, **kwargs):
+        steps.append(self.conf.fine_step_deg)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Registrar, "register_close", spy)
+    for own, relocalizing in ((0.75, 0.75), (None, 0.5)):
+        conf = KeyframeConfig(relocalize_fine_step_deg=own)
+        refiner = KeyframeRefiner(rasters, poses_map, SPEC, NAMES, conf, relocalize_deg=4.0)
+        steps.clear()
+        pose, score = refiner.relocalize(query, np.arange(2))
+        assert steps and set(steps) == {relocalizing} and np.isfinite(score)
+        # a quarter-metre grid at a few metres' reach: a few tenths of a degree at either step
+        assert abs(np.rad2deg(angle_diff(pose[2], truth[2]))) < 0.5 and np.hypot(*(pose[:2] - truth[:2])) < 0.3
+        steps.clear()
+        refiner.register(query[None], truth[None])
+        assert set(steps) == {conf.search.fine_step_deg} == {0.5}  # the tracked frames keep the near step's
+
+
 def test_keyframe_registration_keeps_to_the_windows_it_is_given():
     ref = street(11)
     poses_map = np.array([[0.0, 0.0, 0.0]])
