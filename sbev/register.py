@@ -1023,10 +1023,9 @@ class KeyframeRefiner:
         kf = self.poses_map
         if not np.all(np.isfinite(pose_map)):
             return np.empty(0, dtype=np.intp)  # no guess: no keyframe is near it
-        dist = np.hypot(*(kf[:, :2] - pose_map[:2]).T)
-        turn = np.abs(angle_diff(kf[:, 2], pose_map[2]))
-        # the vehicle in each keyframe's frame: ahead of it along x, aside along y
-        ahead_m, aside_m = se2_relative(kf, np.asarray(pose_map, np.float64)[None])[:, :2].T
+        # the vehicle in each keyframe's frame: ahead of it along x, aside along y, turned from it
+        ahead_m, aside_m, turn_rad = se2_relative(kf, np.asarray(pose_map, np.float64)[None]).T
+        dist, turn = np.hypot(ahead_m, aside_m), np.abs(turn_rad)
         beside = (np.abs(ahead_m) <= c.beside_m[0]) & (np.abs(aside_m) <= c.beside_m[1])
         ok = np.nonzero(((dist <= c.max_distance_m) | beside) & (turn <= np.deg2rad(c.max_heading_deg)))[0]
         rank = dist[ok]
