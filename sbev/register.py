@@ -217,11 +217,11 @@ class KeyframeConfig(BaseModel):
     relocalize_y_m: float = Field(
         7.5, gt=0.0, description="relocalizing, the half-window across each keyframe (the near step keeps search's)"
     )
-    # A relocalization has one frame and no filter to average its heading: refined at three headings
-    # 0.75 deg apart instead of 0.5 its parabola spans more of the agreement's peak (KITTI 00 on one
-    # map, Table II heading MAE fell in all nine tests, sunset 0.209 -> 0.188 deg, other lane 0.217 ->
-    # 0.211). The tracked frames keep search's: their climbs step by it, and 0.75 cost them 43 % of
-    # their time (docs/experiments.md's "A coarser fine heading step in the near step")
+    # A relocalization has one frame and no filter to average its heading. Refined at three headings
+    # 0.75 deg apart instead of 0.5, its parabola spans more of the agreement's peak: Table II heading
+    # MAE fell in every car's new drive of four suites (KITTI 00 sunset 0.209 -> 0.188 deg, urban fog
+    # 0.244 -> 0.205). The tracked frames keep search's: their climbs step by it, and 0.75 there cost
+    # a tracked frame 43 % more time (docs/experiments.md's "Relocalization's own fine heading step")
     relocalize_fine_step_deg: float | None = Field(
         0.75,
         gt=0.0,
