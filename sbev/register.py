@@ -455,6 +455,22 @@ def _windows(raster: np.ndarray, n: int) -> np.ndarray:
     return np.ndarray((m, m, n, n), raster.dtype, buffer=raster, strides=(step_r, step_c, step_r, step_c))
 
 
+@functools.lru_cache(maxsize=8)
+def _no_bits(cells: int) -> np.ndarray:
+    """(1, cells) zeros: a row's Hamming distance to it is its count of set bits."""
+    row = np.zeros((1, cells), np.uint8)
+    row.flags.writeable = False
+    return row
+
+
+def _set_bits(rows: np.ndarray) -> np.ndarray:
+    """(K,) int64 count of set bits of each row of ``rows`` (K, C) uint8, contiguous: OpenCV's
+    Hamming distance to a zero row, one SIMD pass (numpy's bitwise_count and a sum over the
+    counts took five times as long)."""
+    dist, _ = cv2.batchDistance(rows, _no_bits(rows.shape[1]), cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
+    return dist[:, 0].astype(np.int64)
+
+
 def _agreement(
     reference: np.ndarray, border: int, query: np.ndarray, shifts_rc: np.ndarray, weight: float
 ) -> np.ndarray:
@@ -463,21 +479,20 @@ def _agreement(
     both as ``_bits``: (1 + w) [groups agree] - w [both occupied], over the raster (a cell moved
     off it sees nothing). Each shift's window of the reference ANDed with the query, its bits
     counted (a cell's AND holds the occupied bit where both are occupied, and a group bit too where
-    they agree), all shifts in a few whole-array numpy calls: a call per shift (OpenCV's) was as
+    they agree), all shifts in a few whole-array calls: a call per shift (OpenCV's) was as
     fast on one thread, and three times slower with 8 threads passing the GIL between its many calls."""
     n = query.shape[0]
     shifts_rc = np.asarray(shifts_rc, np.int64).reshape(-1, 2)
     if len(shifts_rc) and np.abs(shifts_rc).max() > border:
         raise BevError(f"a shift of {np.abs(shifts_rc).max()} cells reaches past the {border}-cell border")
+    if not len(shifts_rc):
+        return np.zeros(0)
     both_at = _windows(reference, n)[border + shifts_rc[:, 0], border + shifts_rc[:, 1]]  # (K, S, S), a copy
     both_at &= query
     flat = both_at.reshape(len(shifts_rc), -1)
-    occupied = np.uint8(_OCCUPIED)
-    if flat.shape[1] % 8 == 0:  # eight cells a word: fewer to count
-        flat, occupied = flat.view(np.uint64), np.uint64(0x8080808080808080)
-    bits = np.bitwise_count(flat).sum(axis=1, dtype=np.int64)  # both occupied + agreeing
-    flat &= occupied
-    both = np.bitwise_count(flat).sum(axis=1, dtype=np.int64)
+    bits = _set_bits(flat)  # both occupied + agreeing
+    flat &= np.uint8(_OCCUPIED)
+    both = _set_bits(flat)
     return (1.0 + weight) * (bits - both) - weight * both
 
 
@@ -591,6 +606,14 @@ def spread(profile: np.ndarray, step_m: float, temperature: float) -> float:
     return float(np.sqrt(w @ (at - mean) ** 2 / w.sum()))
 
 
+class _References(NamedTuple):
+    """What registration keeps of one reference raster."""
+
+    coarse: _Level  # the coarse pass's spectra
+    fine: np.ndarray | None  # ``_bits`` inside a FINE_WINDOW + 1 border, for ``_agreement``
+    along: np.ndarray | None  # ``_bits`` of along_classes inside ``Registrar._along_border``
+
+
 class Registrar:
     """Registers S-BEVs against a fixed set of reference rasters (one per node)."""
 
@@ -626,7 +649,7 @@ class Registrar:
         self._n_groups = int(self._lut.max())
         self._references = references
         # spectra per reference; bounded where references are many (keyframes), least recent out
-        self._cache: OrderedDict[int, tuple[_Level, np.ndarray | None]] = OrderedDict()
+        self._cache: OrderedDict[int, _References] = OrderedDict()
         self._cache_size = cache_size
         self._lock = threading.Lock()
         n, f = spec.size_px, conf.coarse_factor
@@ -634,8 +657,11 @@ class Registrar:
         # The coarse pass searches around the guess, the fine one around a query pre-shifted there.
         self._reach_c = int(np.ceil(max(conf.search_x_m, conf.search_y_m) / (spec.m_per_px * f))) + 2
         self._pad_c = cv2.getOptimalDFTSize(n // f + self._reach_c + 1)
+        # the along pass's shifts stay within its window of an optimum inside the search window
+        # (from a guess near the reference); a wider one pads anew
+        self._along_border = int(np.ceil((conf.search_x_m + conf.along_window_m) / spec.m_per_px)) + 2
 
-    def _levels(self, node: int) -> tuple[_Level, np.ndarray | None]:
+    def _levels(self, node: int) -> _References:
         with self._lock:
             got = self._cache.get(node)
             if got is not None:
@@ -645,7 +671,10 @@ class Registrar:
             w = self.conf.mismatch_weight
             coarse = _Level(_channels(g, self._n_groups, self.conf.coarse_factor), self._pad_c, w)
             fine = np.pad(_bits(g), self.FINE_WINDOW + 1) if self.conf.fine else None  # for _agreement
-            got = (coarse, fine)
+            along = None
+            if self._along_bits is not None:
+                along = np.pad(self._along_bits[self._references[node]], self._along_border)
+            got = _References(coarse, fine, along)
             with self._lock:
                 self._cache[node] = got
                 while self._cache_size is not None and len(self._cache) > self._cache_size:
@@ -771,7 +800,7 @@ class Registrar:
         coarse cells) and the search runs around zero."""
         c, spec = self.conf, self.spec
         m, f = spec.m_per_px, c.coarse_factor
-        level = self._levels(node)[0]
+        level = self._levels(node).coarse
         pre = (int(round(-guess[0] / (m * f))), int(round(-guess[1] / (m * f))))
         hx, hy, h_deg = _window(c, half)
         half_r = min(int(np.ceil(hx / (m * f))), self._reach_c - 1)
@@ -796,7 +825,7 @@ class Registrar:
         self, q_bits: np.ndarray, node: int, r: float, col: float, theta: float
     ) -> tuple[float, float, float, float]:
         """The coarse optimum refined at full resolution: a few cells and three headings around it."""
-        reference = self._levels(node)[1]
+        reference = self._levels(node).fine
         step, w, weight = self.conf.fine_step_deg, self.FINE_WINDOW, self.conf.mismatch_weight
         pre = (int(round(r)), int(round(col)))
         found = []
@@ -828,7 +857,7 @@ class Registrar:
         lo = np.minimum(np.array([-steps, *np.ceil(start - reach).astype(int)]), at)  # a window under half a cell:
         hi = np.maximum(np.array([steps, *np.floor(start + reach).astype(int)]), at)  # the guess's cell alone
         step_rad = float(np.deg2rad(c.fine_step_deg))
-        reference = self._levels(node)[1]
+        reference = self._levels(node).fine
         lattice = _Lattice(
             reference, self.FINE_WINDOW + 1, q_bits, self.spec, c.mismatch_weight, guess[2], step_rad, lo, hi
         )
@@ -876,17 +905,22 @@ class Registrar:
         across = int(round(col))
         border = int(max(abs(shifts[0]), abs(shifts[-1]), abs(across)))
         rc = np.stack([shifts, np.full(len(shifts), across)], axis=1)
-        profile = _agreement(self._along_reference(node, border), border, turned, rc, self.conf.mismatch_weight)
+        reference, border = self._along_reference(node, border)
+        profile = _agreement(reference, border, turned, rc, self.conf.mismatch_weight)
         k = int(np.argmax(profile))
         if profile[k] <= 0:  # nothing of them agrees anywhere in the window
             return r
         frac = _vertex(*profile[k - 1 : k + 2]) if 0 < k < len(profile) - 1 else 0.0
         return float(shifts[k] + frac)
 
-    def _along_reference(self, node: int, border: int) -> np.ndarray:
-        """``node``'s reference as ``_bits`` of ``along_classes`` inside a zero border of
-        ``border`` cells (cells moved off the raster see nothing), for ``_agreement``."""
-        return np.pad(self._along_bits[self._references[node]], border)
+    def _along_reference(self, node: int, border: int) -> tuple[np.ndarray, int]:
+        """``node``'s reference as ``_bits`` of ``along_classes`` inside a zero border of at least
+        ``border`` cells (cells moved off the raster see nothing), for ``_agreement``, and that
+        border: the cached one, padded once per reference, where it is wide enough."""
+        kept = self._levels(node).along
+        if kept is not None and border <= self._along_border:
+            return kept, self._along_border
+        return np.pad(self._along_bits[self._references[node]], border), border
 
     def along_agreement(self, query: np.ndarray, node: int, pose_rel: np.ndarray) -> float:
         """Agreement (cells, as ``_agreement`` counts) of ``query``'s ``along_classes`` with

@@ -521,6 +521,39 @@ def test_the_correlation_and_the_cell_count_agree_with_a_brute_force_count():
     np.testing.assert_allclose(coarse.sum(axis=0), occupied, atol=1e-6)
 
 
+def test_the_cell_count_holds_for_rasters_of_any_size_and_no_shifts():
+    from sbev.register import _agreement, _bits
+
+    rng = np.random.default_rng(11)
+    n, m, weight = 13, 3, 0.4  # 169 cells: not a whole number of 8-cell words
+    ref = np.where(rng.random((n, n)) < 0.7, rng.integers(1, 7, (n, n)), 0).astype(np.uint8)
+    query = np.where(rng.random((n, n)) < 0.7, rng.integers(1, 7, (n, n)), 0).astype(np.uint8)
+    shifts = np.array([(r, c) for r in range(-m, m + 1) for c in range(-m, m + 1)])
+    np.testing.assert_allclose(
+        _agreement(np.pad(_bits(ref), m), m, _bits(query), shifts, weight),
+        [_agreement_by_brute_force(ref, query, tuple(s), weight) for s in shifts],
+        atol=1e-9,
+    )
+    assert _agreement(np.pad(_bits(ref), m), m, _bits(query), np.zeros((0, 2), int), weight).shape == (0,)
+
+
+def test_the_along_pass_counts_alike_on_the_kept_border_and_on_a_wider_one():
+    reg = Registrar(street(3)[None], SPEC, NAMES, RegisterConfig())
+    query = reg._along_bits[seen_from(street(3), np.array([1.0, 0.5, 0.02]))]
+    kept, border = reg._along_reference(0, 4)
+    assert border > 4 and reg._along_reference(0, 4)[0] is kept  # padded once, then kept
+    wider, wide = reg._along_reference(0, border + 5)  # past the kept border: padded anew
+    assert wide == border + 5
+    shifts = np.array([(r, 1) for r in range(-6, 7)])
+    np.testing.assert_array_equal(_agreement_of(kept, border, query, shifts), _agreement_of(wider, wide, query, shifts))
+
+
+def _agreement_of(reference: np.ndarray, border: int, query: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+    from sbev.register import _agreement
+
+    return _agreement(reference, border, query, shifts, RegisterConfig().mismatch_weight)
+
+
 def test_relocalization_weighs_the_classes_that_say_where_along_the_road_one_stands():
     # two keyframes 12 m apart see the same straight road. The one the query was seen from saw its
     # posts but none of its buildings; the other saw the buildings, and posts elsewhere. Over all
