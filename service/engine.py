@@ -290,7 +290,8 @@ class Engine:
             state.gated += int(out.gated)
             state.last_timestamp_s = meta.timestamp_s
             if filt.initialised and self.settings.trail_length:
-                state.trail = (state.trail + [[meta.timestamp_s, *filt.x.tolist()]])[-self.settings.trail_length :]
+                pose = [meta.timestamp_s, *filt.x[:3].tolist()]  # x, y, theta: not the speed scale
+                state.trail = (state.trail + [pose])[-self.settings.trail_length :]
             state.last = out.model_dump(exclude={"timings_ms"})
             if self.store.put(state, version):
                 break

@@ -1,7 +1,7 @@
 """Session state and the stores that keep it: in memory (one process) or in Redis (replicas).
 
-A session is one blob: a JSON header (ids, rig, counters, trail) followed by the exact byte states
-of its filter and its online S-BEV (odometry and accumulated frames). Both stores give each blob a
+A session is one blob: a JSON header (ids, rig, counters) followed by its trail as float64 rows and
+the exact byte states of its filter and its online S-BEV (odometry and accumulated frames). Both stores give each blob a
 version and write only when the version is still the one read (compare-and-set), so two frames of
 one session arriving at once are applied one after the other: the loser re-reads and re-applies,
 never writes over the winner.
@@ -19,9 +19,16 @@ from collections import OrderedDict
 from dataclasses import dataclass, field, fields
 from typing import Protocol
 
+import numpy as np
+
 from service.errors import TooMany, Unavailable
 
-_MAGIC = b"SBEVSS1\0"
+# SBEVSS2: the trail as float64 rows (JSON's floats were half of the server's per-frame work on a
+# session, 0.5 ms of 100 poses). SBEVSS1, the trail in the JSON, is still read: a Redis store
+# shared with a server of the version before keeps its sessions through an upgrade.
+_MAGIC = b"SBEVSS2\0"
+_MAGIC_V1 = b"SBEVSS1\0"
+TRAIL_COLUMNS = 4  # t_s, x_m, y_m, theta_rad
 
 
 @dataclass
@@ -38,20 +45,23 @@ class SessionState:
     last_timestamp_s: float | None = None
     rate_tokens: float = 0.0
     rate_t_s: float = 0.0  # wall clock of the last refill
-    trail: list[list[float]] = field(default_factory=list)  # [t, x, y, theta] filtered
+    trail: list[list[float]] = field(default_factory=list)  # [t_s, x_m, y_m, theta_rad] filtered
     last: dict | None = None  # the last answer (for the live page)
     filter_bytes: bytes = b""
     sbev_bytes: bytes = b""
 
     def to_bytes(self) -> bytes:
         # shallow: the fields are JSON values already (asdict's deep copy cost more than the frame)
-        head = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("filter_bytes", "sbev_bytes")}
+        skip = ("trail", "filter_bytes", "sbev_bytes")
+        head = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
         h = json.dumps(head, separators=(",", ":")).encode()
+        trail = np.asarray(self.trail, "<f8").reshape(-1, TRAIL_COLUMNS).tobytes()
         return b"".join(
             [
                 _MAGIC,
-                struct.pack("<III", len(h), len(self.filter_bytes), len(self.sbev_bytes)),
+                struct.pack("<IIII", len(h), len(trail), len(self.filter_bytes), len(self.sbev_bytes)),
                 h,
+                trail,
                 self.filter_bytes,
                 self.sbev_bytes,
             ]
@@ -59,13 +69,22 @@ class SessionState:
 
     @classmethod
     def from_bytes(cls, data: bytes) -> SessionState:
-        if not data.startswith(_MAGIC):
-            raise Unavailable("session store holds a record this server cannot read")
         off = len(_MAGIC)
-        nh, nf, na = struct.unpack_from("<III", data, off)
-        off += 12
-        head = json.loads(data[off : off + nh])
-        off += nh
+        if data.startswith(_MAGIC_V1):
+            nh, nf, na = struct.unpack_from("<III", data, off)
+            off += 12
+            head = json.loads(data[off : off + nh])
+            head["trail"] = [row[:TRAIL_COLUMNS] for row in head["trail"]]  # v1 kept the speed scale too
+            off += nh
+        elif data.startswith(_MAGIC):
+            nh, nt, nf, na = struct.unpack_from("<IIII", data, off)
+            off += 16
+            head = json.loads(data[off : off + nh])
+            off += nh
+            head["trail"] = np.frombuffer(data[off : off + nt], "<f8").reshape(-1, TRAIL_COLUMNS).tolist()
+            off += nt
+        else:
+            raise Unavailable("session store holds a record this server cannot read")
         return cls(**head, filter_bytes=data[off : off + nf], sbev_bytes=data[off + nf : off + nf + na])
 
 

@@ -1,5 +1,8 @@
 """Pieces of the service that need no server: byte states, image headers, settings, wire messages."""
 
+import json
+import struct
+
 import cv2
 import numpy as np
 import pytest
@@ -8,7 +11,7 @@ from sbev.bev import BevPoints, BevSpec, OnlineSbev
 from sbev.errors import BevError
 from sbev.filter import FilterError, LocalizationFilter
 from service import images
-from service.errors import Invalid, PayloadTooLarge, SettingsError, UnsupportedMedia
+from service.errors import Invalid, PayloadTooLarge, SettingsError, Unavailable, UnsupportedMedia
 from service.sessions import SessionState
 from service.settings import load_settings
 
@@ -51,11 +54,43 @@ def test_session_state_round_trip():
         3,
         "map",
         frames=7,
-        trail=[[0.1, 1, 2, 3]],
+        trail=[[0.1, 1.0, 2.0, 3.0], [0.2, 1.1, 2.2, 1 / 3]],
         filter_bytes=LocalizationFilter().to_bytes(),
         sbev_bytes=b"\x00\x01",
     )
-    assert SessionState.from_bytes(s.to_bytes()) == s
+    assert SessionState.from_bytes(s.to_bytes()) == s  # the trail's floats bit for bit
+    empty = SessionState("id", "car", None, None, 0.0, 1, "map")
+    assert SessionState.from_bytes(empty.to_bytes()) == empty
+    with pytest.raises(Unavailable, match="cannot read"):
+        SessionState.from_bytes(b"SBEVSS9\0" + s.to_bytes()[8:])
+
+
+def test_a_session_written_by_the_version_before_is_read():
+    """SBEVSS1 kept the trail in the JSON header, with the filter's speed scale in each row."""
+    filt = LocalizationFilter().to_bytes()
+    head = {
+        "session_id": "id",
+        "vehicle_id": "car",
+        "key_hash": None,
+        "rig_json": None,
+        "created_s": 1.5,
+        "map_version": 3,
+        "map_id": "map",
+        "frames": 7,
+        "gated": 0,
+        "last_timestamp_s": 0.2,
+        "rate_tokens": 0.0,
+        "rate_t_s": 0.0,
+        "trail": [[0.1, 1.0, 2.0, 3.0, 1.01]],
+        "last": None,
+    }
+    h = json.dumps(head).encode()
+    blob = b"SBEVSS1\0" + struct.pack("<III", len(h), len(filt), 2) + h + filt + b"\x00\x01"
+    s = SessionState.from_bytes(blob)
+    assert (
+        s.trail == [[0.1, 1.0, 2.0, 3.0]] and s.frames == 7 and s.filter_bytes == filt and s.sbev_bytes == b"\x00\x01"
+    )
+    assert SessionState.from_bytes(s.to_bytes()) == s  # and written on in the new form
 
 
 def test_image_headers_are_read_before_decoding():
