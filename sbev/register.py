@@ -383,7 +383,9 @@ def _channels(groups: np.ndarray, n_groups: int, factor: int) -> np.ndarray:
     counts = np.bincount(
         (_block_ids(groups.shape[0], factor, n_groups) + groups).ravel(), minlength=s * s * (n_groups + 1)
     )
-    return counts.reshape(s * s, n_groups + 1)[:, 1:].T.reshape(n_groups, s, s).astype(np.float32) * (1.0 / factor**2)
+    # made contiguous: a transposed view's planes cost OpenCV a copy each and numpy's any() 15x
+    planes = np.ascontiguousarray(counts.reshape(s * s, n_groups + 1)[:, 1:].T).reshape(n_groups, s, s)
+    return planes.astype(np.float32) * (1.0 / factor**2)
 
 
 def _vertex(a: float, b: float, c: float) -> float:
