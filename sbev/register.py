@@ -368,24 +368,34 @@ def _pix_and_inverse(spec: BevSpec) -> tuple[np.ndarray, np.ndarray]:
     return pix, np.linalg.inv(pix)
 
 
-@functools.lru_cache(maxsize=8)
-def _block_ids(size_px: int, factor: int, n_groups: int) -> np.ndarray:
-    """(S, S) int64: the (S/f)^2 (G + 1)-bins of each cell's block, for ``_channels``."""
-    block = np.arange(size_px) // factor
-    return (block[:, None] * (size_px // factor) + block[None, :]) * (n_groups + 1)
+@functools.lru_cache(maxsize=16)
+def _block_fields(n_groups: int, factor: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """For ``_channels``: (group id -> its one bit-field set to 1, each field's shift, field width).
+    A field holds one group's count over an (f x f) block, 0..f^2, so a block's fields sum
+    without carrying into each other."""
+    bits = (factor * factor).bit_length()
+    dtype = np.uint32 if n_groups * bits <= 32 else np.uint64
+    shifts = (bits * np.arange(n_groups)).astype(dtype)
+    code = np.zeros(256, dtype)
+    code[1 : n_groups + 1] = np.ones(n_groups, dtype) << shifts
+    return code, shifts[:, None, None], bits
 
 
 def _channels(groups: np.ndarray, n_groups: int, factor: int) -> np.ndarray:
-    """(S, S) group ids -> (G, S/f, S/f) float32 shares of each group 1..G per (f x f) block."""
+    """(S, S) group ids -> (G, S/f, S/f) float32 shares of each group 1..G per (f x f) block, C-contiguous
+    (a transposed view's planes cost OpenCV a copy each). The counts are added as bit-fields of
+    one word per cell, all groups at once: a quarter faster than a bincount over (block, group)."""
     if factor == 1:
         return (groups[None] == np.arange(1, n_groups + 1, dtype=groups.dtype)[:, None, None]).astype(np.float32)
-    s = groups.shape[0] // factor
-    counts = np.bincount(
-        (_block_ids(groups.shape[0], factor, n_groups) + groups).ravel(), minlength=s * s * (n_groups + 1)
-    )
-    # made contiguous: a transposed view's planes cost OpenCV a copy each and numpy's any() 15x
-    planes = np.ascontiguousarray(counts.reshape(s * s, n_groups + 1)[:, 1:].T).reshape(n_groups, s, s)
-    return planes.astype(np.float32) * (1.0 / factor**2)
+    code, shifts, bits = _block_fields(n_groups, factor)
+    cells = code[groups]
+    total = cells[::factor, ::factor].copy()
+    for i in range(factor):
+        for j in range(factor):
+            if i or j:
+                total += cells[i::factor, j::factor]
+    counts = (total[None] >> shifts) & code.dtype.type((1 << bits) - 1)
+    return counts.astype(np.float32) * (1.0 / factor**2)
 
 
 def _vertex(a: float, b: float, c: float) -> float:

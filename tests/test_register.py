@@ -537,6 +537,22 @@ def test_the_cell_count_holds_for_rasters_of_any_size_and_no_shifts():
     assert _agreement(np.pad(_bits(ref), m), m, _bits(query), np.zeros((0, 2), int), weight).shape == (0,)
 
 
+@pytest.mark.parametrize("factor", [2, 3, 4, 8])
+def test_coarse_planes_hold_each_groups_share_of_every_block(factor):
+    from sbev.register import _channels
+
+    rng = np.random.default_rng(factor)
+    n, groups = 48, 7  # seven groups of an 8x8 block's counts (0..64): the widest fields there are
+    ids = np.where(rng.random((n, n)) < 0.6, rng.integers(1, groups + 1, (n, n)), 0).astype(np.uint8)
+    ids[:factor, :factor] = 3  # a block all of one group: its share is 1
+    planes = _channels(ids, groups, factor)
+    s = n // factor
+    blocks = ids.reshape(s, factor, s, factor).transpose(0, 2, 1, 3).reshape(s, s, -1)
+    expected = np.stack([(blocks == g).mean(axis=2) for g in range(1, groups + 1)]).astype(np.float32)
+    np.testing.assert_array_equal(planes, expected)
+    assert planes.flags["C_CONTIGUOUS"] and planes[2, 0, 0] == 1.0
+
+
 def test_the_along_pass_counts_alike_on_the_kept_border_and_on_a_wider_one():
     reg = Registrar(street(3)[None], SPEC, NAMES, RegisterConfig())
     query = reg._along_bits[seen_from(street(3), np.array([1.0, 0.5, 0.02]))]
