@@ -401,7 +401,7 @@ def _channels(groups: np.ndarray, n_groups: int, factor: int) -> np.ndarray:
 def _vertex(a: float, b: float, c: float) -> float:
     """Offset of a parabola's peak through three equally spaced samples, in steps (|.| <= 0.5)."""
     d = a - 2 * b + c
-    return 0.0 if d >= 0 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
+    return 0.0 if d >= 0 else float(min(max(0.5 * (a - c) / d, -0.5), 0.5))  # np.clip: 15x as long
 
 
 def _spectrum(plane: np.ndarray, pad: int) -> np.ndarray:

@@ -553,6 +553,17 @@ def test_coarse_planes_hold_each_groups_share_of_every_block(factor):
     assert planes.flags["C_CONTIGUOUS"] and planes[2, 0, 0] == 1.0
 
 
+def test_a_parabola_through_three_samples_finds_its_peak_within_half_a_step():
+    from sbev.register import _vertex
+
+    def f(x):
+        return -((x - 0.3) ** 2)
+
+    assert _vertex(f(-1.0), f(0.0), f(1.0)) == pytest.approx(0.3)
+    assert _vertex(f(-1.0) - 9, f(0.0), f(1.0) + 9) == 0.5  # a peak past the next sample: held at half a step
+    assert _vertex(1.0, 0.0, 1.0) == 0.0 and _vertex(1.0, 1.0, 1.0) == 0.0  # no peak
+
+
 def test_the_along_pass_counts_alike_on_the_kept_border_and_on_a_wider_one():
     reg = Registrar(street(3)[None], SPEC, NAMES, RegisterConfig())
     query = reg._along_bits[seen_from(street(3), np.array([1.0, 0.5, 0.02]))]
