@@ -1,10 +1,10 @@
 """Session state and the stores that keep it: in memory (one process) or in Redis (replicas).
 
-A session is one blob: a JSON header (ids, rig, counters) followed by its trail as float64 rows and
-the exact byte states of its filter and its online S-BEV (odometry and accumulated frames). Both stores give each blob a
-version and write only when the version is still the one read (compare-and-set), so two frames of
-one session arriving at once are applied one after the other: the loser re-reads and re-applies,
-never writes over the winner.
+A session is one blob: a JSON header (ids, rig, counters) followed by its trail as float64 rows
+and the exact byte states of its filter and its online S-BEV (odometry and accumulated frames).
+Both stores give each blob a version and write only when the version is still the one read
+(compare-and-set), so two frames of one session arriving at once are applied one after the other:
+the loser re-reads and re-applies, never writes over the winner.
 """
 
 from __future__ import annotations
@@ -70,21 +70,21 @@ class SessionState:
     @classmethod
     def from_bytes(cls, data: bytes) -> SessionState:
         off = len(_MAGIC)
-        if data.startswith(_MAGIC_V1):
-            nh, nf, na = struct.unpack_from("<III", data, off)
+        if data.startswith(_MAGIC_V1):  # the trail in the header
+            (nh, nf, na), nt = struct.unpack_from("<III", data, off), None
             off += 12
-            head = json.loads(data[off : off + nh])
-            head["trail"] = [row[:TRAIL_COLUMNS] for row in head["trail"]]  # v1 kept the speed scale too
-            off += nh
         elif data.startswith(_MAGIC):
             nh, nt, nf, na = struct.unpack_from("<IIII", data, off)
             off += 16
-            head = json.loads(data[off : off + nh])
-            off += nh
-            head["trail"] = np.frombuffer(data[off : off + nt], "<f8").reshape(-1, TRAIL_COLUMNS).tolist()
-            off += nt
         else:
             raise Unavailable("session store holds a record this server cannot read")
+        head = json.loads(data[off : off + nh])
+        off += nh
+        if nt is None:
+            head["trail"] = [row[:TRAIL_COLUMNS] for row in head["trail"]]  # v1 kept the speed scale too
+        else:
+            head["trail"] = np.frombuffer(data[off : off + nt], "<f8").reshape(-1, TRAIL_COLUMNS).tolist()
+            off += nt
         return cls(**head, filter_bytes=data[off : off + nf], sbev_bytes=data[off + nf : off + nf + na])
 
 
