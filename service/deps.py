@@ -9,7 +9,8 @@ from fastapi import Depends, Header, Request
 from service.engine import Engine
 
 
-def get_engine(request: Request) -> Engine:
+async def get_engine(request: Request) -> Engine:
+    # async: FastAPI runs a plain def dependency on a worker thread, a hop per request
     return request.app.state.engine
 
 

@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import queue
 import signal
 import threading
 import time
 from collections import OrderedDict
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,49 +120,126 @@ def _localize(recipe: MapRecipe, raster: np.ndarray, vote_k: int) -> Measurement
 
 
 # -- in the server process ------------------------------------------------------------------------
+def _serve(conn, parent_pid: int) -> None:
+    """A worker's loop: (function, arguments) in, (ok, result or exception) out, over its own pipe."""
+    _init_worker(parent_pid)
+    while True:
+        try:
+            fn, args = conn.recv()
+        except (EOFError, OSError):  # the server closed its end, or died
+            return
+        try:
+            reply = (True, fn(*args))
+        except Exception as exc:  # the caller re-raises it: a core error stays a core error
+            reply = (False, exc)
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+        except Exception as exc:  # an exception or result that does not pickle
+            conn.send((False, RuntimeError(f"a tracking worker's answer did not pickle: {exc}")))
+
+
+class _WorkerGone(Exception):
+    """The worker's pipe broke: the process died (out of memory, killed)."""
+
+
+class _Worker:
+    """One spawned worker process and the server's end of its pipe; one thread uses it at a time."""
+
+    def __init__(self, ctx):
+        self._ctx = ctx
+        self.start()
+
+    def start(self) -> None:
+        here, there = self._ctx.Pipe(duplex=True)
+        self.process = self._ctx.Process(target=_serve, args=(there, os.getpid()), daemon=True, name="sbev-track")
+        self.process.start()
+        there.close()  # only the worker holds that end: its death reads as EOF here
+        self.conn = here
+
+    def call(self, fn, args: tuple):
+        """``fn(*args)`` there; its exception raised here as it was; ``_WorkerGone`` if it died."""
+        try:
+            self.conn.send((fn, args))  # pickled whole before a byte goes: what does not pickle sends nothing
+        except (EOFError, OSError):
+            raise _WorkerGone from None
+        try:
+            ok, value = self.conn.recv()
+        except (EOFError, OSError):
+            raise _WorkerGone from None
+        except BaseException:  # cut off mid-answer: the rest of it would answer the next frame
+            self.restart()
+            raise
+        if not ok:
+            raise value
+        return value
+
+    def restart(self) -> None:
+        self.stop(timeout_s=0.0)
+        self.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self.conn.close()  # the worker reads EOF and returns
+        self.process.join(timeout_s)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+
+
 class TrackPool:
-    """``processes`` spawned workers (never forked: the server runs gRPC and uvicorn threads). A
-    worker that dies (out of memory, killed) fails the frames it held with ``Unavailable`` and
-    the pool is started anew for the next ones."""
+    """``processes`` spawned workers (never forked: the server runs gRPC and uvicorn threads), each
+    behind its own pipe: a frame goes from the calling thread straight to a free worker and back,
+    two wake-ups, where a ``ProcessPoolExecutor`` took five (its manager and feeder threads; about
+    1.5 ms a frame on the 2-core machine, docs/experiments.md). A thread waits for a free worker
+    when all are busy. A worker that dies (out of memory, killed) fails the frame it held with
+    ``Unavailable`` and is replaced for the next ones."""
 
     def __init__(self, processes: int):
         if processes < 1:
             raise ValueError("a track pool needs at least one process")
         self.processes = processes
         self._ctx = multiprocessing.get_context("spawn")
-        self._lock = threading.Lock()
-        self._executor = self._start()
-
-    def _start(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(
-            self.processes, mp_context=self._ctx, initializer=_init_worker, initargs=(os.getpid(),)
-        )
+        self._idle: queue.SimpleQueue[_Worker] = queue.SimpleQueue()
+        for _ in range(processes):
+            self._idle.put(_Worker(self._ctx))
 
     def warm(self, recipe: MapRecipe) -> set[int]:
-        """Start the workers and open the map in them (each worker otherwise opens it on its first
-        frame); the pids that answered."""
-        return set(self._call(_warm, recipe, times=self.processes))
+        """Open the map in every worker (each otherwise opens it on its first frame); their pids."""
+        workers = [self._idle.get() for _ in range(self.processes)]  # all of them, each once
+        pids = set()
+        try:
+            for w in workers:
+                pids.add(self._call_on(w, _warm, (recipe,)))
+        finally:
+            for w in workers:
+                self._idle.put(w)
+        return pids
 
     def step(
         self, recipe: MapRecipe, conf: TrackConfig, filter_bytes: bytes, inputs: StepInputs
     ) -> tuple[StepResult, bytes]:
-        return self._call(_step, recipe, conf, filter_bytes, inputs)[0]
+        return self._call(_step, recipe, conf, filter_bytes, inputs)
 
     def localize(self, recipe: MapRecipe, raster: np.ndarray, vote_k: int) -> Measurement:
         """``Localizer.localize`` (no session, no prior: the node step) in a worker."""
-        return self._call(_localize, recipe, raster, vote_k)[0]
+        return self._call(_localize, recipe, raster, vote_k)
 
-    def _call(self, fn, *args, times: int = 1) -> list:
-        executor = self._executor
+    def _call(self, fn, *args):
+        worker = self._idle.get()
         try:
-            futures = [executor.submit(fn, *args) for _ in range(times)]
-            return [f.result() for f in futures]
-        except BrokenProcessPool:
-            with self._lock:
-                if self._executor is executor:  # the first thread to see it restarts the pool
-                    executor.shutdown(wait=False, cancel_futures=True)
-                    self._executor = self._start()
+            return self._call_on(worker, fn, args)
+        finally:
+            self._idle.put(worker)
+
+    def _call_on(self, worker: _Worker, fn, args: tuple):
+        """``fn(*args)`` in ``worker``; a dead one is replaced in place and its frame fails."""
+        try:
+            return worker.call(fn, args)
+        except _WorkerGone:
+            worker.restart()  # the same handle, a new process behind it
             raise Unavailable("a tracking worker process died; the frame was not applied, send it again") from None
 
     def close(self) -> None:
-        self._executor.shutdown(wait=True, cancel_futures=True)
+        for _ in range(self.processes):
+            self._idle.get().stop()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 import signal
 import time
 
@@ -85,3 +86,24 @@ def test_a_dead_worker_fails_its_frame_and_the_pool_starts_anew(tiny_bundle, tin
         assert LocalizationFilter.from_bytes(state).t_s == first.t_s
     finally:
         p.close()
+
+
+def test_a_worker_os_error_is_the_frame_s_not_a_dead_worker(tiny_bundle, pool):
+    """An OSError raised by the work itself (a map folder gone, say) arrives as that error, and the
+    worker that raised it stays: only a broken pipe means a dead worker."""
+    recipe = MapRecipe(tiny_bundle, 1, LocalizerOptions())
+    before = pool.warm(recipe)
+    with pytest.raises(FileNotFoundError):
+        pool._call(os.stat, "/nonexistent/sbev-map")
+    assert pool.warm(recipe) == before
+
+
+def test_an_argument_that_does_not_pickle_leaves_the_worker_answering(tiny_bundle, tiny_drive, tiny_sbevs, pool):
+    recipe = MapRecipe(tiny_bundle, 1, LocalizerOptions())
+    before = pool.warm(recipe)
+    with pytest.raises((TypeError, AttributeError, pickle.PicklingError)):
+        pool._call(os.stat, lambda: None)
+    first = _inputs(open_drive(tiny_drive), tiny_sbevs, 1)[0]
+    step, state = pool.step(recipe, TrackConfig(), LocalizationFilter().to_bytes(), first)
+    assert LocalizationFilter.from_bytes(state).t_s == first.t_s
+    assert pool.warm(recipe) == before
