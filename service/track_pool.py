@@ -190,8 +190,8 @@ class _Worker:
 class TrackPool:
     """``processes`` spawned workers (never forked: the server runs gRPC and uvicorn threads), each
     behind its own pipe: a frame goes from the calling thread straight to a free worker and back,
-    two wake-ups, where a ``ProcessPoolExecutor`` took five (its manager and feeder threads; about
-    1.5 ms a frame on the 2-core machine, docs/experiments.md). A thread waits for a free worker
+    two wake-ups, where a ``ProcessPoolExecutor`` took five (its manager and feeder threads): the
+    trip adds 0.7-0.9 ms to a step, not 1.2-1.5 (docs/experiments.md). A thread waits for a free worker
     when all are busy. A worker that dies (out of memory, killed) fails the frame it held with
     ``Unavailable`` and is replaced for the next ones."""
 
