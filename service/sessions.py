@@ -69,15 +69,24 @@ class SessionState:
 
     @classmethod
     def from_bytes(cls, data: bytes) -> SessionState:
+        if not data.startswith((_MAGIC, _MAGIC_V1)):
+            raise Unavailable("session store holds a record this server cannot read")
+        try:
+            return cls._parse(data)
+        except (struct.error, ValueError, TypeError, KeyError) as exc:  # a record cut short or garbled
+            raise Unavailable(f"session store holds a corrupt session record ({type(exc).__name__})") from None
+
+    @classmethod
+    def _parse(cls, data: bytes) -> SessionState:
         off = len(_MAGIC)
         if data.startswith(_MAGIC_V1):  # the trail in the header
             (nh, nf, na), nt = struct.unpack_from("<III", data, off), None
             off += 12
-        elif data.startswith(_MAGIC):
+        else:
             nh, nt, nf, na = struct.unpack_from("<IIII", data, off)
             off += 16
-        else:
-            raise Unavailable("session store holds a record this server cannot read")
+        if off + nh + (nt or 0) + nf + na != len(data):
+            raise ValueError("the record's lengths do not add up to its size")
         head = json.loads(data[off : off + nh])
         off += nh
         if nt is None:

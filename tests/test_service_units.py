@@ -63,6 +63,10 @@ def test_session_state_round_trip():
     assert SessionState.from_bytes(empty.to_bytes()) == empty
     with pytest.raises(Unavailable, match="cannot read"):
         SessionState.from_bytes(b"SBEVSS9\0" + s.to_bytes()[8:])
+    blob = s.to_bytes()
+    for broken in (blob[:-1], blob[:12], blob + b"\0", blob[:24] + b"x" + blob[25:]):  # cut, padded, garbled
+        with pytest.raises(Unavailable, match="corrupt session record"):
+            SessionState.from_bytes(broken)
 
 
 def test_a_session_written_by_the_version_before_is_read():
