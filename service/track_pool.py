@@ -11,6 +11,7 @@ stay in the server process.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 import queue
@@ -30,6 +31,7 @@ from sbev.tracking import StepResult, TrackConfig, track_step
 from service.errors import Unavailable
 from service.threads import configure_threads
 
+log = logging.getLogger("sbev.track_pool")
 _LOCALIZERS_KEPT = 2  # per worker: the active map version and the one before (frames in flight)
 _PARENT_POLL_S = 1.0
 
@@ -152,11 +154,17 @@ class _Worker:
         self.start()
 
     def start(self) -> None:
+        """A new process behind this handle; the old one, if any, stopped first by the caller."""
         here, there = self._ctx.Pipe(duplex=True)
-        self.process = self._ctx.Process(target=_serve, args=(there, os.getpid()), daemon=True, name="sbev-track")
-        self.process.start()
-        there.close()  # only the worker holds that end: its death reads as EOF here
-        self.conn = here
+        process = self._ctx.Process(target=_serve, args=(there, os.getpid()), daemon=True, name="sbev-track")
+        try:
+            process.start()
+        except BaseException:
+            here.close()
+            raise
+        finally:
+            there.close()  # only the worker holds that end: its death reads as EOF here
+        self.process, self.conn = process, here
 
     def call(self, fn, args: tuple):
         """``fn(*args)`` there; its exception raised here as it was; ``_WorkerGone`` if it died."""
@@ -234,10 +242,20 @@ class TrackPool:
 
     def _call_on(self, worker: _Worker, fn, args: tuple):
         """``fn(*args)`` in ``worker``; a dead one is replaced in place and its frame fails."""
+        if worker.conn.closed:  # the last restart failed: try once more before this frame
+            try:
+                worker.start()
+            except Exception as exc:
+                raise Unavailable(
+                    f"no tracking worker process could be started ({exc}); send the frame again"
+                ) from None
         try:
             return worker.call(fn, args)
         except _WorkerGone:
-            worker.restart()  # the same handle, a new process behind it
+            try:
+                worker.restart()  # the same handle, a new process behind it
+            except Exception:  # cannot start one now (out of memory, say): the next frame tries again
+                log.exception("a tracking worker could not be started again")
             raise Unavailable("a tracking worker process died; the frame was not applied, send it again") from None
 
     def close(self) -> None:

@@ -6,6 +6,7 @@ import os
 import pickle
 import signal
 import time
+from multiprocessing.context import SpawnProcess
 
 import numpy as np
 import pytest
@@ -107,3 +108,31 @@ def test_an_argument_that_does_not_pickle_leaves_the_worker_answering(tiny_bundl
     step, state = pool.step(recipe, TrackConfig(), LocalizationFilter().to_bytes(), first)
     assert LocalizationFilter.from_bytes(state).t_s == first.t_s
     assert pool.warm(recipe) == before
+
+
+def test_a_worker_that_cannot_start_again_fails_frames_until_it_can(tiny_bundle, tiny_drive, tiny_sbevs, monkeypatch):
+    """Out of memory when a dead worker is replaced: its frames get 503 (never a 500, never a hang),
+    and the first frame after a start succeeds again is answered."""
+    recipe = MapRecipe(tiny_bundle, 1, LocalizerOptions())
+    first = _inputs(open_drive(tiny_drive), tiny_sbevs, 1)[0]
+    empty = LocalizationFilter().to_bytes()
+    p = TrackPool(1)
+    try:
+        (pid,) = p.warm(recipe)
+        os.kill(pid, signal.SIGKILL)
+        time.sleep(0.5)
+        real = SpawnProcess.start
+
+        def refuse(self):
+            raise OSError("no memory for a new process")
+
+        monkeypatch.setattr(SpawnProcess, "start", refuse)
+        with pytest.raises(Unavailable, match="worker process died"):
+            p.step(recipe, TrackConfig(), empty, first)
+        with pytest.raises(Unavailable, match="could be started.*no memory"):
+            p.step(recipe, TrackConfig(), empty, first)
+        monkeypatch.setattr(SpawnProcess, "start", real)
+        step, state = p.step(recipe, TrackConfig(), empty, first)
+        assert LocalizationFilter.from_bytes(state).t_s == first.t_s
+    finally:
+        p.close()
