@@ -188,15 +188,7 @@ def bench_service(
     if track_processes is None:
         track_processes = usable_cores()
     drive = open_drive(drive_path)
-    local = LocalSbev(bundle, drive.rig)
-    speed, yaw, _ = drive.sensor_rows()
-    n = min(len(drive), sbev_frames + 1)
-    sbevs = np.stack(
-        [
-            local.frame(float(drive.timestamps_s[i]), speed[i], yaw[i], drive.left_rgb(i), drive.right_rgb(i))
-            for i in tqdm(range(n), desc="client S-BEVs", unit="frame")
-        ]
-    )
+    sbevs = LocalSbev(bundle, drive.rig).drive_frames(drive, sbev_frames + 1, progress=True)
     sbev_list, sbev_looped = _frames(drive, sbev_frames + 1, sbevs)
     stereo_list, stereo_looped = _frames(drive, stereo_frames + 1, None)
     from service.process import start_server

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from client.results import ClientError
 from sbev.bev import OnlineSbev
@@ -29,3 +30,15 @@ class LocalSbev:
     def frame(self, t_s: float, speed_mps: float, yaw_rate_radps: float, left, right) -> np.ndarray:
         self.online.advance(t_s, speed_mps, yaw_rate_radps)
         return self.online.push(self.pipeline.points(left, right))
+
+    def drive_frames(self, drive, n: int, progress: bool = False) -> np.ndarray:
+        """(n, S, S): the S-BEVs of a drive's first ``n`` frames (fewer if it is shorter), with its
+        INS velocities, as its vehicle's client makes them one after the other."""
+        speed, yaw, _ = drive.sensor_rows()
+        frames = range(min(len(drive), n))
+        if progress:
+            frames = tqdm(frames, desc="client S-BEVs", unit="frame")
+        ts = drive.timestamps_s
+        return np.stack(
+            [self.frame(float(ts[i]), speed[i], yaw[i], drive.left_rgb(i), drive.right_rgb(i)) for i in frames]
+        )

@@ -114,14 +114,7 @@ def tiny_sbevs(tiny_drive, tiny_bundle) -> np.ndarray:
     from sbev.datasets import open_drive
 
     drive = open_drive(tiny_drive)
-    local = LocalSbev(tiny_bundle, drive.rig)
-    speed, yaw, _ = drive.sensor_rows()
-    return np.stack(
-        [
-            local.frame(float(drive.timestamps_s[i]), speed[i], yaw[i], drive.left_rgb(i), drive.right_rgb(i))
-            for i in range(40)
-        ]
-    )
+    return LocalSbev(tiny_bundle, drive.rig).drive_frames(drive, 40)
 
 
 @pytest.fixture(scope="session")

@@ -112,3 +112,17 @@ def test_the_service_benchmark_counts_the_frames_a_tracked_session_registers_dir
         assert row["accepted_share"] > 0.5  # a drive of the map's world, tracked
         # the first frames relocalize, the rest follow the filter's prediction
         assert 0.5 < row["direct_share"] < 1.0, row
+
+
+def test_a_drive_s_first_frames_are_the_s_bevs_its_client_makes_in_turn(tiny_drive, tiny_bundle):
+    from client.local_sbev import LocalSbev
+    from sbev.datasets import open_drive
+
+    drive = open_drive(tiny_drive)
+    speed, yaw, _ = drive.sensor_rows()
+    one_by_one = LocalSbev(tiny_bundle, drive.rig)
+    expected = [
+        one_by_one.frame(float(drive.timestamps_s[i]), speed[i], yaw[i], drive.left_rgb(i), drive.right_rgb(i))
+        for i in range(4)
+    ]
+    np.testing.assert_array_equal(LocalSbev(tiny_bundle, drive.rig).drive_frames(drive, 4), np.stack(expected))

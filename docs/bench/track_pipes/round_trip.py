@@ -14,7 +14,9 @@ import numpy as np
 
 
 def main(tree: str, bundle: Path, drive_path: Path) -> None:
-    sys.path.insert(0, tree)  # before any service import; spawned workers inherit the path
+    # before any import of the project, so that all of it is TREE's (an older tree has no
+    # LocalSbev.drive_frames: the S-BEVs are made here frame by frame); spawned workers inherit the path
+    sys.path.insert(0, tree)
     from client.local_sbev import LocalSbev
     from sbev.datasets import open_drive
     from sbev.filter import LocalizationFilter

@@ -14,7 +14,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 from client.bench import _frames, _scenario
@@ -41,14 +40,7 @@ def _server_and_workers_s(pid: int) -> tuple[float, float]:
 
 def main(trees: list[str], rounds: int, bundle: Path, drive_path: Path, out: Path) -> None:
     drive = open_drive(drive_path)
-    speed, yaw, _ = drive.sensor_rows()
-    local = LocalSbev(bundle, drive.rig)
-    ts = drive.timestamps_s
-    n = min(len(drive), 301)
-    sbevs = np.stack(
-        [local.frame(float(ts[i]), speed[i], yaw[i], drive.left_rgb(i), drive.right_rgb(i)) for i in range(n)]
-    )
-    frames, _ = _frames(drive, 301, sbevs)
+    frames, _ = _frames(drive, 301, LocalSbev(bundle, drive.rig).drive_frames(drive, 301, progress=True))
     rows = []
     here = os.getcwd()
     for r in range(rounds):
