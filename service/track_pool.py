@@ -176,8 +176,8 @@ class _Worker:
             ok, value = self.conn.recv()
         except (EOFError, OSError):
             raise _WorkerGone from None
-        except BaseException:  # cut off mid-answer: the rest of it would answer the next frame
-            self.restart()
+        except BaseException:  # cut off mid-answer: the rest of it would answer the next frame, so
+            self.stop(timeout_s=0.0)  # this process goes; the pool starts another before the next call
             raise
         if not ok:
             raise value
@@ -242,7 +242,7 @@ class TrackPool:
 
     def _call_on(self, worker: _Worker, fn, args: tuple):
         """``fn(*args)`` in ``worker``; a dead one is replaced in place and its frame fails."""
-        if worker.conn.closed:  # the last restart failed: try once more before this frame
+        if worker.conn.closed:  # stopped, and no new process since (a restart that failed): try now
             try:
                 worker.start()
             except Exception as exc:

@@ -72,7 +72,7 @@ def test_a_worker_error_arrives_as_the_core_error(tiny_bundle, pool):
         pool.step(recipe, TrackConfig(), LocalizationFilter().to_bytes(), bad)
 
 
-def test_a_dead_worker_fails_its_frame_and_the_pool_starts_anew(tiny_bundle, tiny_drive, tiny_sbevs):
+def test_a_dead_worker_fails_its_frame_and_a_new_one_takes_its_place(tiny_bundle, tiny_drive, tiny_sbevs):
     recipe = MapRecipe(tiny_bundle, 1, LocalizerOptions())
     first = _inputs(open_drive(tiny_drive), tiny_sbevs, 1)[0]
     p = TrackPool(1)
