@@ -1,4 +1,4 @@
-"""Keyframes extended past what the map's camera usually sees, from the keyframes just behind them.
+"""Keyframes extended past what the map's camera usually sees, from the keyframes around them.
 
 Registration counts the cells where a query and a keyframe agree. A keyframe sees a wedge ahead of
 its camera; a query that sees wider (another rig) or less far (a short stereo baseline) loses cells
@@ -7,6 +7,10 @@ it, so the count draws it ahead (the demo's robot on a car's map, registered fro
 +0.80 m along the road). The keyframes a few metres behind saw those cells: filled from them, a
 keyframe is the map around its pose rather than one view of it. Cells inside the usual footprint
 keep the keyframe's own view (filling its sparse holes there too cost the car in fog).
+
+In a turn the road bends out of a keyframe's wedge; a vehicle in another lane sees the bend where
+the keyframes a few metres ahead saw it, and the count draws it towards the map's lane (two lanes
+over in a left turn, Table II lateral -0.46 m on average). The keyframes ahead fill those cells.
 """
 
 from __future__ import annotations
@@ -28,6 +32,12 @@ class KeyframeFillConfig(BaseModel):
 
     # 6 m: three keyframes 2 m apart; 12 m or 20 m gained the robot nothing more (+0.52, +0.55 m)
     behind_m: float = Field(6.0, gt=0.0, description="keyframes up to this far behind a keyframe fill it")
+    ahead_m: float = Field(
+        6.0,
+        ge=0.0,
+        description="keyframes up to this far ahead of it fill it too, nearest first with those behind "
+        "(0: those behind alone)",
+    )
     footprint_share: float = Field(
         0.2, gt=0.0, lt=1.0, description="the footprint: the cells occupied in more than this share of the keyframes"
     )
@@ -43,11 +53,13 @@ def footprint(rasters: np.ndarray, share: float, chunk: int = 256) -> np.ndarray
     return counts > share * max(len(rasters), 1)
 
 
-def fill_from_behind(rasters: np.ndarray, poses_map: np.ndarray, spec: BevSpec, conf: KeyframeFillConfig) -> np.ndarray:
+def fill_from_neighbours(
+    rasters: np.ndarray, poses_map: np.ndarray, spec: BevSpec, conf: KeyframeFillConfig
+) -> np.ndarray:
     """``rasters`` (K, S, S) with each one's empty cells outside the ``footprint`` filled from the
-    keyframes up to ``conf.behind_m`` behind it (in its own frame) that face within
-    ``conf.max_turn_deg`` of it, nearest first, each warped into its frame (nearest cell). A new
-    array; the fill reads the keyframes as seen, never a filled one."""
+    keyframes up to ``conf.behind_m`` behind it and ``conf.ahead_m`` ahead of it (in its own
+    frame) that face within ``conf.max_turn_deg`` of it, nearest first, each warped into its frame
+    (nearest cell). A new array; the fill reads the keyframes as seen, never a filled one."""
     rasters = np.asarray(rasters)
     poses_map = np.asarray(poses_map, np.float64)
     if rasters.ndim != 3 or rasters.shape[1:] != (spec.size_px, spec.size_px) or poses_map.shape != (len(rasters), 3):
@@ -62,15 +74,17 @@ def fill_from_behind(rasters: np.ndarray, poses_map: np.ndarray, spec: BevSpec, 
         return out
     tree = cKDTree(poses_map[:, :2])
     max_turn = np.deg2rad(conf.max_turn_deg)
-    for k, near in enumerate(tree.query_ball_point(poses_map[:, :2], conf.behind_m)):
+    for k, near in enumerate(tree.query_ball_point(poses_map[:, :2], max(conf.behind_m, conf.ahead_m))):
         near = np.array([j for j in near if j != k], np.int64)
         if not len(near):
             continue
         in_k = se2_relative(poses_map[k][None], poses_map[near])  # the neighbours in k's frame
-        keep = (in_k[:, 0] < 0.0) & (np.abs(angle_diff(poses_map[near, 2], poses_map[k, 2])) <= max_turn)
-        near, in_k = near[keep], in_k[keep]
+        dist = np.hypot(in_k[:, 0], in_k[:, 1])
+        reach = np.where(in_k[:, 0] < 0.0, conf.behind_m, conf.ahead_m)
+        keep = (dist <= reach) & (np.abs(angle_diff(poses_map[near, 2], poses_map[k, 2])) <= max_turn)
+        near, dist = near[keep], dist[keep]
         todo = outside & (out[k] == 0)
-        for j in near[np.argsort(np.hypot(in_k[:, 0], in_k[:, 1]), kind="stable")]:
+        for j in near[np.argsort(dist, kind="stable")]:
             if not todo.any():
                 break
             seen = warp_sbev(rasters[j], spec, se2_relative(poses_map[j], poses_map[k]))  # j's view from k

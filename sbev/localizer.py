@@ -113,7 +113,7 @@ KeyframeFillField = Annotated[
     KeyframeFillConfig | None,
     Field(
         default_factory=KeyframeFillConfig,
-        description="keyframes filled from those behind them where the map's camera rarely sees "
+        description="keyframes filled from those around them where the map's camera rarely sees "
         "(sbev.keyframe_fill); None (a suite's null): each keyframe as it saw",
         json_schema_extra=lambda schema: schema.update(default=KeyframeFillConfig().model_dump()),
     ),

@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sbev.bev import BevSpec, pix_from_vehicle
 from sbev.errors import BevError
 from sbev.geometry import angle_diff, se2_compose, se2_relative, se2_weighted_mean
-from sbev.keyframe_fill import KeyframeFillConfig, fill_from_behind
+from sbev.keyframe_fill import KeyframeFillConfig, fill_from_neighbours
 from sbev.keyframe_gaps import relocalize_reach_m
 
 # class id -> group (0 = not scored). Classes a segmenter confuses in bad weather share a group;
@@ -998,7 +998,7 @@ class KeyframeFit(NamedTuple):
 
 class KeyframeRefiner:
     """The second registration step (``KeyframeConfig``) over a map's keyframes, filled from the
-    keyframes behind them where ``fill`` is given (``sbev.keyframe_fill``)."""
+    keyframes around them where ``fill`` is given (``sbev.keyframe_fill``)."""
 
     def __init__(
         self,
@@ -1016,7 +1016,7 @@ class KeyframeRefiner:
         self.poses_map = np.asarray(poses_map, np.float64)
         self.conf = conf
         if fill is not None:
-            rasters = fill_from_behind(rasters, self.poses_map, spec, fill)
+            rasters = fill_from_neighbours(rasters, self.poses_map, spec, fill)
         # "nearest": the near step searches headings against the nearest keyframe alone, the others
         # at its heading (their coarse pass is most of a tracked frame's time: 17 -> 12 ms a frame
         # on KITTI 00, raw lateral error +3 mm; docs/experiments.md's service section)

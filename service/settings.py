@@ -65,7 +65,7 @@ class Settings(BaseSettings):
     )
     keyframe_fill: bool = Field(
         True,
-        description="fill the keyframes from those behind them where the map's camera rarely sees "
+        description="fill the keyframes from those around them where the map's camera rarely sees "
         "(sbev.keyframe_fill): for clients whose camera sees wider or less far than the map's",
     )
 

@@ -1,13 +1,13 @@
-"""Keyframes filled from those behind them: the cells outside the map's footprint come from the
-keyframe behind, where they lie; a query that sees wider and less far than the map's camera is no
-longer drawn ahead of its pose."""
+"""Keyframes filled from those around them: the cells outside the map's footprint come from the
+keyframes behind and, in a turn, ahead, where they lie; a query that sees wider and less far than
+the map's camera is no longer drawn ahead of its pose."""
 
 import numpy as np
 import pytest
 
 from sbev.errors import BevError
 from sbev.geometry import se2_relative
-from sbev.keyframe_fill import KeyframeFillConfig, fill_from_behind, footprint
+from sbev.keyframe_fill import KeyframeFillConfig, fill_from_neighbours, footprint
 from sbev.register import KeyframeConfig, KeyframeRefiner
 from tests.test_register import NAMES, SPEC, seen_from, street
 
@@ -34,7 +34,7 @@ def test_cells_outside_the_footprint_come_from_the_keyframe_behind_where_they_li
     world = street(4)
     rasters, poses = drive(world)  # 2 m apart: whole 0.25 m cells, so the warps are exact
     before = rasters.copy()
-    filled = fill_from_behind(rasters, poses, SPEC, KeyframeFillConfig())
+    filled = fill_from_neighbours(rasters, poses, SPEC, KeyframeFillConfig())
     assert np.array_equal(rasters, before)  # the input is left as it was
     inside = footprint(rasters, 0.2)
     assert inside.any() and not inside.all()
@@ -48,24 +48,47 @@ def test_cells_outside_the_footprint_come_from_the_keyframe_behind_where_they_li
         assert np.array_equal(filled[k][new], truth[new])
 
 
-def test_keyframes_ahead_or_facing_away_do_not_fill():
+def test_keyframes_ahead_when_told_not_to_or_facing_away_do_not_fill():
     world = street(4)
     rasters, poses = drive(world, count=2)
-    filled = fill_from_behind(rasters, poses, SPEC, KeyframeFillConfig())
+    behind_only = KeyframeFillConfig(ahead_m=0.0)
+    filled = fill_from_neighbours(rasters, poses, SPEC, behind_only)
     assert np.array_equal(filled[0], rasters[0]) and not np.array_equal(filled[1], rasters[1])  # 1 is ahead of 0
     flipped = poses.copy()
     flipped[0, 2] = np.pi  # the keyframe behind faces back
-    assert np.array_equal(fill_from_behind(rasters, flipped, SPEC, KeyframeFillConfig())[1], rasters[1])
-    far = fill_from_behind(rasters, poses, SPEC, KeyframeFillConfig(behind_m=1.5))  # 2 m is beyond reach
+    assert np.array_equal(fill_from_neighbours(rasters, flipped, SPEC, behind_only)[1], rasters[1])
+    assert np.array_equal(fill_from_neighbours(rasters, flipped, SPEC, KeyframeFillConfig())[1], rasters[1])
+    far = fill_from_neighbours(rasters, poses, SPEC, KeyframeFillConfig(behind_m=1.5, ahead_m=1.5))  # 2 m apart
     assert np.array_equal(far, rasters)
+
+
+def test_the_keyframes_ahead_fill_what_they_saw_beyond_a_keyframes_reach_where_it_lies():
+    # a camera that sees 20 m: the keyframes 2 and 4 m ahead saw 2 and 4 m farther (in a turn it is
+    # beside the wedge, where the road bends out of it, that they saw)
+    world = street(4)
+    xs = np.arange(6) * 2.0
+    poses = np.stack([xs, np.zeros(6), np.zeros(6)], axis=1)
+    rasters = np.stack([wedge(seen_from(world, p), 35.0, 20.0) for p in poses])
+    behind = fill_from_neighbours(rasters, poses, SPEC, KeyframeFillConfig(ahead_m=0.0))
+    around = fill_from_neighbours(rasters, poses, SPEC, KeyframeFillConfig())
+    ahead_m = (SPEC.size_px - 0.5 - np.arange(SPEC.size_px)) * SPEC.m_per_px  # each row's distance ahead
+    x_m = np.repeat(ahead_m[:, None], SPEC.size_px, axis=1)
+    assert np.array_equal(around[-1], behind[-1])  # nothing ahead of the last one
+    for k in range(len(poses) - 1):
+        new = around[k] != behind[k]
+        assert new.sum() > 50
+        assert not behind[k][new].any()  # cells the fill from behind left empty
+        assert (x_m[new] > 20.0).all() and (x_m[new] <= 20.0 + 2.0 * (len(poses) - 1 - k) + 0.5).all()
+        truth = seen_from(world, poses[k])
+        assert np.array_equal(around[k][new], truth[new])  # whole-cell warps: exact
 
 
 def test_bad_shapes_are_refused():
     rasters, poses = drive(street(4), count=2)
     with pytest.raises(BevError, match="keyframe fill"):
-        fill_from_behind(rasters, poses[:1], SPEC, KeyframeFillConfig())
+        fill_from_neighbours(rasters, poses[:1], SPEC, KeyframeFillConfig())
     with pytest.raises(BevError, match="keyframe fill"):
-        fill_from_behind(rasters[:, :64], poses, SPEC, KeyframeFillConfig())
+        fill_from_neighbours(rasters[:, :64], poses, SPEC, KeyframeFillConfig())
     with pytest.raises(ValueError):
         KeyframeFillConfig(behind_m=3.0, typo=1.0)
 

@@ -31,7 +31,7 @@ KeyframeFillOption = Annotated[
     bool,
     typer.Option(
         "--keyframe-fill/--no-keyframe-fill",
-        help="fill the keyframes from those behind them where the map's camera rarely sees (sbev.keyframe_fill)",
+        help="fill the keyframes from those around them where the map's camera rarely sees (sbev.keyframe_fill)",
     ),
 ]
 bench_app = typer.Typer(no_args_is_help=True, help="Measured benchmarks, written as JSON.")

@@ -163,6 +163,7 @@ def write(out: Path, suite: Suite, results: dict, runs: dict, bundle: Bundle) ->
                     f"; each keyframe's empty cells outside the map's footprint (cells filled in over "
                     f"{suite.keyframe_fill.footprint_share:g} of the keyframes) filled from the keyframes up to "
                     f"{suite.keyframe_fill.behind_m:g} m behind it"
+                    + (f" and {suite.keyframe_fill.ahead_m:g} m ahead" if suite.keyframe_fill.ahead_m > 0 else "")
                     if suite.keyframe_fill is not None
                     else ""
                 )
